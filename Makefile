@@ -1,0 +1,29 @@
+# make demo: a simulated 4-drone mission end to end.  make test: the suite.
+PY ?= python3
+VENV := .venv
+BIN := $(VENV)/bin
+STAMP := $(VENV)/.installed
+
+.PHONY: demo test bench lint clean
+
+$(STAMP): pyproject.toml
+	$(PY) -m venv $(VENV)
+	$(BIN)/pip install -q --upgrade pip
+	$(BIN)/pip install -q -e '.[dev]'
+	touch $(STAMP)
+
+demo: $(STAMP)
+	$(BIN)/cf mission examples/four_drones.toml --sim 4 --log demo-flight.mcap
+
+test: $(STAMP)
+	$(BIN)/ruff check groundstation trajectories firmware_params tests bench
+	$(BIN)/pytest -n 2 --dist loadfile
+
+bench: $(STAMP)
+	@for f in bench/bench_*.py; do echo "== $$f"; $(BIN)/python $$f || exit 1; done
+
+lint: $(STAMP)
+	$(BIN)/ruff check groundstation trajectories firmware_params tests bench
+
+clean:
+	rm -rf $(VENV) .pytest_cache build *.egg-info

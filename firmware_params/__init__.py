@@ -1,0 +1,1 @@
+"""Firmware parameter schema, profiles and the Crazyflie vehicle model."""

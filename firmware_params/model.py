@@ -1,0 +1,103 @@
+"""Physical model of the Crazyflie 2.x used by planning, feasibility and the simulator.
+
+Values from Greiff (2017) unless noted; the thesis gives no inertia, so the
+inertia is the published Crazyflie 2.0 identification (J. Förster, "System
+Identification of the Crazyflie 2.0 Nano Quadrocopter", ETH Zürich, 2015).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field, replace
+
+import numpy as np
+
+GRAVITY = 9.81  # m/s^2
+
+
+@dataclass(frozen=True)
+class VehicleModel:
+    """Rigid body, rotors and × mixer of one Crazyflie.
+
+    Rotors are numbered as the firmware's motors: M1 front-right (+x, -y),
+    M2 back-right, M3 back-left, M4 front-left; arms at 45° to the body axes.
+    """
+
+    mass: float = 0.027  # kg, (4.7)
+    gravity: float = GRAVITY  # m/s^2
+    thrust_coefficient: float = 2.2e-8  # k, N/(rad/s)^2 per rotor, (2.7), (A.2)
+    drag_torque_coefficient: float = 1e-9  # b, N m/(rad/s)^2, (2.8), (A.4)
+    arm_length: float = 0.046  # l, m, A.1
+    rotor_speed_max: float = 2500.0  # rad/s, Omega_max
+    rotor_speed_min: float = 0.0  # rad/s
+    inertia: tuple[float, float, float] = (1.66e-5, 1.67e-5, 2.93e-5)  # kg m^2 (Förster 2015)
+    drag: tuple[float, float, float] = (0.0, 0.0, 0.0)  # D_B diagonal, kg/s, (2.13)
+    rotor_time_constant: float = 0.02  # s, first-order rotor lag (2.3, optional fidelity)
+    thrust_map_omega: float = 8.87e-8  # beta_2 of T(Omega) for 4 rotors, Table A.1
+    thrust_map_duty: tuple[float, float] = (0.35, 0.26)  # T(d) = 0.35 d + 0.26 d^2, Table A.1
+    sources: dict = field(
+        default_factory=lambda: {
+            "mass": "Greiff 2017, (4.7)",
+            "thrust_coefficient": "Greiff 2017, A.1 (A.2)",
+            "drag_torque_coefficient": "Greiff 2017, A.1 (A.4)",
+            "arm_length": "Greiff 2017, A.1",
+            "rotor_speed_max": "Greiff 2017, 4 and DESIGN.md §6",
+            "inertia": "Förster 2015, ETH Zürich (Crazyflie 2.0 identification)",
+        },
+        compare=False,
+    )
+
+    @property
+    def hover_thrust(self) -> float:
+        """m g, N."""
+        return self.mass * self.gravity
+
+    @property
+    def max_thrust(self) -> float:
+        """4 k Omega_max^2, N (about 0.55 N)."""
+        return 4.0 * self.thrust_coefficient * self.rotor_speed_max**2
+
+    @property
+    def max_rotor_thrust(self) -> float:
+        """k Omega_max^2, N."""
+        return self.thrust_coefficient * self.rotor_speed_max**2
+
+    @property
+    def hover_rotor_speed(self) -> float:
+        """Omega_h with 4 k Omega_h^2 = m g, rad/s (4.7)."""
+        return math.sqrt(self.hover_thrust / (4.0 * self.thrust_coefficient))
+
+    @property
+    def inertia_matrix(self) -> np.ndarray:
+        return np.diag(self.inertia)
+
+    def mixer(self) -> np.ndarray:
+        """M with [T, tau_phi, tau_theta, tau_psi] = M @ Omega^2 for the × configuration.
+
+        Rows (2.9) for thrust and roll/pitch torque, (A.4) for yaw torque.
+        """
+        k, b = self.thrust_coefficient, self.drag_torque_coefficient
+        kl = k * self.arm_length / math.sqrt(2.0)
+        return np.array(
+            [
+                [k, k, k, k],
+                [-kl, -kl, kl, kl],
+                [-kl, kl, kl, -kl],
+                [-b, b, -b, b],
+            ]
+        )
+
+    def inverse_mixer(self) -> np.ndarray:
+        """M^-1: Omega^2 = M^-1 @ [T, tau] (2.11)."""
+        return np.linalg.inv(self.mixer())
+
+    def rotor_thrusts(self, wrench: np.ndarray) -> np.ndarray:
+        """Per-rotor thrusts k Omega_i^2 (N) for wrenches [T, tau] of shape (..., 4)."""
+        omega_sq = np.asarray(wrench) @ self.inverse_mixer().T
+        return self.thrust_coefficient * omega_sq
+
+    def with_(self, **changes) -> VehicleModel:
+        return replace(self, **changes)
+
+
+CRAZYFLIE_2 = VehicleModel()

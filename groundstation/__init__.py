@@ -1,0 +1,1 @@
+"""The cf ground station: CLI, swarm, links, simulator, telemetry, analysis."""
