@@ -81,9 +81,7 @@ def firmware_decode_positions(data: bytes, times: np.ndarray) -> np.ndarray:
         t0 += ms / 1000
     out = []
     for t in times:
-        start, duration, axes = next(
-            (p for p in pieces if t < p[0] + p[1]), pieces[-1]
-        )
+        start, duration, axes = next((p for p in pieces if t < p[0] + p[1]), pieces[-1])
         s = min(max((t - start) / duration, 0.0), 1.0)
         row = []
         for points in axes:
@@ -136,8 +134,12 @@ def test_compressed_byte_layout_of_known_pieces():
     line = PiecewisePolynomial(np.array([2.0]), np.zeros((1, 4, 8)))
     line.coefficients[0, :, 0] = [0.5, -0.25, 1.0, 0.0]
     line.coefficients[0, 0, 1] = 0.5  # x: 0.5 -> 1.5 m, others constant
-    traj = hold(np.array([0.5, -0.25, 1.0]), 0.0, 1.0).concatenate(line).concatenate(
-        rest_to_rest(np.array([1.5, -0.25, 1.0, 0.0]), np.array([1.5, -0.25, 1.0, 0.1]), 1.0)
+    traj = (
+        hold(np.array([0.5, -0.25, 1.0]), 0.0, 1.0)
+        .concatenate(line)
+        .concatenate(
+            rest_to_rest(np.array([1.5, -0.25, 1.0, 0.0]), np.array([1.5, -0.25, 1.0, 0.1]), 1.0)
+        )
     )
     data = pack_compressed(traj).data
     assert struct.unpack_from("<hhhh", data, 0) == (500, -250, 1000, 0)
@@ -174,8 +176,9 @@ def test_compressed_round_trip_bytes_and_reported_error(traj):
         assert err.max() <= packed.errors[key] * 1.05 + 1e-9
     assert np.abs(got.yaw - want.yaw).max() <= packed.errors["yaw"] * 1.05 + 1e-9
     # an independent de Casteljau decoder agrees with the power-basis one
-    np.testing.assert_allclose(firmware_decode_positions(packed.data, t), got.derivatives[0],
-                               atol=1e-9)
+    np.testing.assert_allclose(
+        firmware_decode_positions(packed.data, t), got.derivatives[0], atol=1e-9
+    )
 
 
 @given(

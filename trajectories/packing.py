@@ -50,7 +50,7 @@ import math
 import struct
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
-from functools import lru_cache
+from functools import cache
 
 import numpy as np
 
@@ -147,7 +147,7 @@ def unpack_poly4d(data: bytes, n_pieces: int) -> PiecewisePolynomial:
 # ------------------------------------------------------------------------- Bézier
 
 
-@lru_cache(maxsize=None)
+@cache
 def _bernstein_to_power(degree: int) -> np.ndarray:
     """M with ``M @ points`` = power coefficients in s in [0, 1] of a Bézier curve."""
     n = degree
@@ -158,7 +158,7 @@ def _bernstein_to_power(degree: int) -> np.ndarray:
     return m
 
 
-@lru_cache(maxsize=None)
+@cache
 def _power_to_bernstein(degree: int) -> np.ndarray:
     """Inverse of `_bernstein_to_power`: control points from power coefficients in s."""
     n = degree
@@ -206,9 +206,9 @@ def _encode_axis(b: np.ndarray, p0: float) -> tuple[int, np.ndarray]:
     exact = _exact_encoding(b, p0)
     if exact is not None:
         return exact
-    for storage, degree in enumerate(COMPRESSED_DEGREES):
-        if np.sum(np.abs(b[degree + 1 :])) <= _DEGREE_TOLERANCE or degree == 7:
-            break
+    lower = [np.sum(np.abs(b[d + 1 :])) <= _DEGREE_TOLERANCE for d in COMPRESSED_DEGREES[:3]]
+    storage = next((s for s, ok in enumerate(lower) if ok), 3)
+    degree = COMPRESSED_DEGREES[storage]
     points = _power_to_bernstein(degree) @ b[: degree + 1]
     quantised = np.concatenate([[p0], np.round(points[1:])])
     # canonical form: the rounded curve may be exactly of lower degree
