@@ -1,0 +1,132 @@
+"""An in-process simulated swarm reachable through cflib as ``sim://0``, ``sim://1``, ...
+
+    with start_inprocess(4, loss=0.05, speed=10) as sim:
+        with SyncCrazyflie(sim.uris[0]) as scf:
+            ...
+
+Only one in-process simulator is current at a time (``sim://`` URIs carry no
+simulator name): starting a second one while another is open raises
+`SimulatorRunning`; close the first (or leave its ``with`` block) first.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+from . import link
+from .radio import ChannelConfig, RadioChannel
+from .runner import SimRunner
+
+
+class SimulatorRunning(RuntimeError):
+    """An in-process simulator is already current."""
+
+
+def make_simulator(
+    count: int, initial_positions: Sequence[Sequence[float]] | None = None, seed: int = 0
+) -> tuple[Any, Any]:
+    """The physics (`SimSwarm`) and the firmware (`SimFirmware`) of ``count`` drones."""
+    from .firmware import SimFirmware
+    from .swarm import SimSwarm
+
+    swarm = SimSwarm(count, initial_positions=initial_positions, seed=seed)
+    return swarm, SimFirmware(swarm)
+
+
+@dataclass
+class SimHandle:
+    """A running in-process simulator: ``uris``, ``swarm``, ``firmware``, ``runner``, ``radio``.
+
+    ``radios`` lists every radio channel (``radio`` is the first); drone i is on
+    ``radios[i // drones_per_radio]``.
+    """
+
+    swarm: Any
+    firmware: Any
+    runner: SimRunner
+    hub: link.SimLinkHub
+    radios: list[RadioChannel] = field(default_factory=list)
+
+    @property
+    def uris(self) -> list[str]:
+        return self.hub.uris
+
+    @property
+    def radio(self) -> RadioChannel:
+        return self.radios[0]
+
+    def broadcast(self, header: int, data: bytes, radio: int = 0) -> int:
+        """Send one packet to every drone of ``radio`` in one slot; returns copies delivered."""
+        return self.hub.broadcast(radio, header, data)
+
+    def close(self) -> None:
+        """Stop the clock, fail open links, and stop being the current simulator (idempotent)."""
+        if link.current() is self.hub:
+            link.set_current(None)
+        self.hub.close()
+        self.runner.close()
+
+    def __enter__(self) -> SimHandle:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+def start_inprocess(
+    count: int,
+    initial_positions: Sequence[Sequence[float]] | None = None,
+    loss: float = 0.0,
+    latency_ms: float = 0.0,
+    speed: float = 1.0,
+    seed: int = 0,
+    bandwidth: float = 500.0,
+    **options: Any,
+) -> SimHandle:
+    """Start ``count`` simulated drones and make them reachable as ``sim://0..count-1``.
+
+    ``loss``: per-attempt loss probability each way (the radio retransmits up to
+    ``retries`` times, default 3); ``latency_ms`` one-way delay; ``speed``
+    simulated/wall time (``math.inf``: as fast as possible); ``bandwidth``
+    packets/s each way per radio.  Further ``options``: ``jitter_ms``,
+    ``retries``, ``queue_limit``, ``drones_per_radio`` (default: all on one radio),
+    ``chunk`` (clock step, s).
+    """
+    swarm, firmware = make_simulator(count, initial_positions, seed)
+    return start_with(swarm, firmware, loss=loss, latency_ms=latency_ms, speed=speed, seed=seed,
+                      bandwidth=bandwidth, **options)
+
+
+def start_with(
+    swarm: Any,
+    firmware: Any,
+    loss: float = 0.0,
+    latency_ms: float = 0.0,
+    speed: float = 1.0,
+    seed: int = 0,
+    bandwidth: float = 500.0,
+    jitter_ms: float | None = None,
+    retries: int = 3,
+    queue_limit: int = 256,
+    drones_per_radio: int | None = None,
+    chunk: float = 0.002,
+) -> SimHandle:
+    """`start_inprocess` for a swarm and firmware built elsewhere (e.g. test doubles)."""
+    if link.current() is not None and not link.current().closed:
+        raise SimulatorRunning(
+            "an in-process simulator is already running; close it before starting another"
+        )
+    config = ChannelConfig(loss=loss, latency_ms=latency_ms, jitter_ms=jitter_ms,
+                           bandwidth=bandwidth, retries=retries, queue_limit=queue_limit)
+    per_radio = drones_per_radio or max(1, swarm.count)
+    n_radios = max(1, math.ceil(swarm.count / per_radio))
+    radios = [RadioChannel(config, seed=seed * 1000 + k) for k in range(n_radios)]
+    runner = SimRunner(swarm, firmware, speed=speed, chunk=chunk)
+    hub = link.SimLinkHub(runner, radios, per_radio)
+    link.register()
+    link.set_current(hub)
+    runner.start()
+    return SimHandle(swarm, firmware, runner, hub, radios)

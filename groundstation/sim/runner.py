@@ -1,0 +1,257 @@
+"""The simulator clock: advances the swarm and moves packets between radios and firmware.
+
+`SimRunner` owns one lock (a `threading.Condition`) that guards the swarm, the
+firmware and every `RadioChannel` attached to it.  Its thread advances
+``swarm.step(chunk)`` in small steps (default 2 ms simulated) paced so simulated
+time runs at ``speed`` x wall time; after each step it collects
+``firmware.poll(i)`` of every drone, hands those packets to the drone's radio and
+delivers whatever has arrived.  Transports (the ``sim://`` link, the UDP server)
+call `SimRunner.submit` from their own threads: the packet is handled
+immediately under the lock, so a request whose slot is free and whose latency is
+zero is answered at once (cflib's TOC download needs hundreds of round trips).
+
+``speed``: 1 is real time; larger values run faster (e.g. 20); ``math.inf`` runs
+as fast as the CPU allows (tests).  When the host cannot keep up the clock runs
+as fast as it can and rebases, rather than bursting to catch up.  The lock is
+never held while sleeping.  An exception inside the loop is logged and the loop
+carries on (``errors`` counts them).
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import threading
+import time
+from collections.abc import Callable, Iterable
+from dataclasses import dataclass
+from typing import Any
+
+from .radio import DOWN, UP, RadioChannel
+
+logger = logging.getLogger(__name__)
+
+Sink = Callable[[int, int, bytes], None]
+"""Receives (drone index, header, payload) that arrived at the ground side; must not block."""
+
+_MAX_LAG = 0.25  # wall s behind schedule before the clock rebases instead of catching up
+_MAX_PUMP_ROUNDS = 64  # bound on reply-of-reply rounds per pump (zero-latency ping-pong)
+
+
+@dataclass
+class _Route:
+    channel: RadioChannel
+    sink: Sink
+
+
+class SimRunner:
+    """Clock thread of one simulator; see the module docstring.
+
+    ``swarm`` needs ``step(duration)``, ``time`` and ``count``; ``firmware`` needs
+    ``receive(index, header, data) -> [(header, data)]`` and ``poll(index)``.
+    """
+
+    def __init__(
+        self, swarm: Any, firmware: Any, speed: float = 1.0, chunk: float = 0.002
+    ) -> None:
+        if not speed > 0:
+            raise ValueError(f"speed must be > 0 (math.inf: as fast as possible), got {speed}")
+        if not chunk > 0:
+            raise ValueError(f"chunk must be > 0 s, got {chunk}")
+        self.swarm = swarm
+        self.firmware = firmware
+        self.chunk = chunk
+        self.lock = threading.Condition(threading.RLock())
+        self.errors = 0
+        self._speed = float(speed)
+        self._routes: dict[int, _Route] = {}
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        self._rebase = True
+        self._last_error_log = -math.inf
+
+    # ---- lifecycle ---------------------------------------------------------------------
+    def start(self) -> SimRunner:
+        """Start the clock thread (idempotent)."""
+        if self._thread is None:
+            self._thread = threading.Thread(target=self._run, name="cf-sim-clock", daemon=True)
+            self._thread.start()
+        return self
+
+    def close(self, timeout: float = 5.0) -> None:
+        """Stop the clock thread and wait for it (idempotent)."""
+        self._stop.set()
+        with self.lock:
+            self.lock.notify_all()
+        if self._thread is not None and self._thread is not threading.current_thread():
+            self._thread.join(timeout)
+            if self._thread.is_alive():
+                logger.warning("simulator clock thread did not stop within %.1f s", timeout)
+        self._thread = None
+
+    @property
+    def closed(self) -> bool:
+        return self._stop.is_set()
+
+    def __enter__(self) -> SimRunner:
+        return self.start()
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    @property
+    def speed(self) -> float:
+        """Simulated seconds per wall second (``math.inf``: as fast as possible)."""
+        return self._speed
+
+    @speed.setter
+    def speed(self, value: float) -> None:
+        if not value > 0:
+            raise ValueError(f"speed must be > 0, got {value}")
+        self._speed = float(value)
+        self._rebase = True
+
+    @property
+    def time(self) -> float:
+        """Simulated time (s)."""
+        return float(self.swarm.time)
+
+    # ---- routing -----------------------------------------------------------------------
+    def attach(self, channel: RadioChannel, indices: Iterable[int], sink: Sink) -> None:
+        """Put drones ``indices`` on ``channel``; packets they send go to ``sink``."""
+        indices = list(indices)
+        with self.lock:
+            for index in indices:
+                if not 0 <= index < self.swarm.count:
+                    raise IndexError(f"no drone {index} (swarm has {self.swarm.count})")
+                if index in self._routes:
+                    raise ValueError(f"drone {index} is already on a radio")
+            for index in indices:
+                self._routes[index] = _Route(channel, sink)
+
+    def detach(self, indices: Iterable[int]) -> None:
+        with self.lock:
+            for index in indices:
+                self._routes.pop(index, None)
+
+    def channel_of(self, index: int) -> RadioChannel:
+        return self._routes[index].channel
+
+    # ---- transports' entry points (any thread) -----------------------------------------
+    def submit(self, index: int, header: int, data: bytes) -> bool:
+        """Send one packet from the ground to drone ``index`` now; False if the radio dropped it."""
+        with self.lock:
+            route = self._routes.get(index)
+            if route is None or self.closed:
+                return False
+            now = self.time
+            delivery = route.channel.uplink(now, index, header, data)
+            self._pump(now)
+            return delivery is not None
+
+    def broadcast(self, channel: RadioChannel, header: int, data: bytes) -> int:
+        """One broadcast slot on ``channel`` to all its drones; returns copies delivered."""
+        with self.lock:
+            if self.closed:
+                return 0
+            indices = [i for i, r in sorted(self._routes.items()) if r.channel is channel]
+            now = self.time
+            copies = channel.broadcast(now, indices, header, data)
+            self._pump(now)
+            return len(copies)
+
+    def wait(self, predicate: Callable[[], bool], timeout: float) -> bool:
+        """Wait (wall ``timeout`` s) until ``predicate()`` holds; it is checked under the lock
+        after every clock step.  The lock is released while waiting."""
+        deadline = time.monotonic() + timeout
+        with self.lock:
+            while not predicate():
+                remaining = deadline - time.monotonic()
+                if remaining <= 0 or self.closed:
+                    return predicate()
+                self.lock.wait(min(remaining, 0.05))
+            return True
+
+    # ---- internals ---------------------------------------------------------------------
+    def _channels(self) -> list[RadioChannel]:
+        seen: dict[int, RadioChannel] = {}
+        for route in self._routes.values():
+            seen.setdefault(id(route.channel), route.channel)
+        return list(seen.values())
+
+    def _pump(self, now: float) -> None:
+        """Deliver every packet due by ``now``; replies that are due at once go out too."""
+        for _ in range(_MAX_PUMP_ROUNDS):
+            moved = False
+            for channel in self._channels():
+                for delivery in channel.pop_due(now):
+                    moved = True
+                    if delivery.direction == UP:
+                        self._to_firmware(channel, now, delivery.index, delivery.header,
+                                          delivery.data)
+                    elif delivery.direction == DOWN:
+                        self._to_ground(delivery.index, delivery.header, delivery.data)
+            if not moved:
+                return
+
+    def _to_firmware(
+        self, channel: RadioChannel, now: float, index: int, header: int, data: bytes
+    ) -> None:
+        try:
+            replies = self.firmware.receive(index, header, data)
+        except Exception:
+            self._log_error(f"firmware of drone {index} failed on header 0x{header:02x}")
+            return
+        for reply_header, reply_data in replies or ():
+            channel.downlink(now, index, reply_header, bytes(reply_data))
+
+    def _to_ground(self, index: int, header: int, data: bytes) -> None:
+        route = self._routes.get(index)
+        if route is None:
+            return
+        try:
+            route.sink(index, header, data)
+        except Exception:
+            self._log_error(f"transport of drone {index} failed")
+
+    def _step_locked(self) -> None:
+        self.swarm.step(self.chunk)
+        now = self.time
+        for index in range(self.swarm.count):
+            packets = self.firmware.poll(index)
+            route = self._routes.get(index)
+            if route is None:
+                continue
+            for header, data in packets or ():
+                route.channel.downlink(now, index, header, bytes(data))
+        self._pump(now)
+
+    def _run(self) -> None:
+        wall0 = sim0 = 0.0
+        while not self._stop.is_set():
+            with self.lock:
+                try:
+                    self._step_locked()
+                except Exception:
+                    self._log_error("simulator step failed")
+                now = self.time
+                self.lock.notify_all()
+            if math.isinf(self._speed):
+                time.sleep(0)  # let transports take the lock
+                continue
+            wall = time.perf_counter()
+            if self._rebase:
+                wall0, sim0, self._rebase = wall, now, False
+                continue
+            ahead = wall0 + (now - sim0) / self._speed - wall
+            if ahead > 0:
+                self._stop.wait(ahead)
+            elif ahead < -_MAX_LAG:
+                self._rebase = True  # cannot keep up: run flat out, do not burst
+
+    def _log_error(self, what: str) -> None:
+        self.errors += 1
+        now = time.monotonic()
+        if now - self._last_error_log > 1.0:  # at most one traceback a second
+            self._last_error_log = now
+            logger.exception("%s (errors so far: %d)", what, self.errors)
