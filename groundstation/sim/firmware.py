@@ -1,0 +1,149 @@
+"""The firmware side of CRTP for a simulated swarm: what cflib sends, answered
+the way the Crazyflie firmware answers.
+
+``SimFirmware.receive`` dispatches one incoming packet of drone ``index`` to the
+port's service and returns the immediate replies; ``poll`` returns the
+asynchronous packets now due (log data); ``drone_time_ms`` is the drone's own
+clock, its boot offset plus the swarm's simulated time.  Nothing here raises on
+malformed input: a packet that makes a service fail is dropped (and logged).
+Thread safety is the transport's job.
+
+Port map (DESIGN §4): console 0, param 2, commander 3, mem 4, log 5,
+localization 6, generic setpoint 7, high-level commander 8, supervisor 9,
+platform 13, link 15.
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Sequence
+
+import numpy as np
+
+from groundstation.sim import crtp, platform
+from groundstation.sim.hlcommander import HighLevelCommander
+from groundstation.sim.logblocks import LogService
+from groundstation.sim.memory import MemoryService
+from groundstation.sim.params import ParamService
+from groundstation.sim.toc import Toc, TocEntry
+
+logger = logging.getLogger(__name__)
+
+MAX_BOOT_OFFSET_MS = 5000
+CONSOLE_BANNER = "SYS: Crazyflie simulator (cf) drone {index}\n"
+
+
+def _tables() -> tuple[Sequence[object], Sequence[object]]:
+    from groundstation.sim import variables
+
+    return variables.PARAMS, variables.LOGS
+
+
+class SimFirmware:
+    """CRTP services of every drone of ``swarm``.
+
+    ``boot_offsets_ms`` (count,) sets each drone's clock at swarm time 0; by
+    default they are drawn from ``seed`` in [0, 5 s) so drone clocks differ as
+    real boots do.  ``params``/``logs`` override the variable tables (VarSpec
+    records; default ``groundstation.sim.variables.PARAMS`` / ``LOGS``).
+    """
+
+    def __init__(self, swarm: object, boot_offsets_ms=None, seed: int = 0,
+                 params: Sequence[object] | None = None,
+                 logs: Sequence[object] | None = None, banner: bool = True):
+        self.swarm = swarm
+        self.count = int(swarm.count)
+        if params is None or logs is None:
+            default_params, default_logs = _tables()
+            params = default_params if params is None else params
+            logs = default_logs if logs is None else logs
+        if boot_offsets_ms is None:
+            rng = np.random.default_rng(seed)
+            boot_offsets_ms = rng.integers(0, MAX_BOOT_OFFSET_MS, size=self.count)
+        self.boot_offsets_ms = np.asarray(boot_offsets_ms, dtype=np.int64).reshape(self.count)
+        self.param_toc = Toc(params, "param")
+        self.log_toc = Toc(logs, "log")
+        self.params = ParamService(swarm, self.param_toc)
+        self.memory = MemoryService(self.count)
+        self.hl = HighLevelCommander(swarm, lambda i: self.memory.trajectory[i])
+        self.supervisor = platform.SupervisorState(swarm)
+        self.logs = [LogService(self.log_toc) for _ in range(self.count)]
+        self._banner_pending = np.full(self.count, bool(banner))
+        self._cache_time: float | None = None
+        self._cache: dict[str, np.ndarray] = {}
+
+    # clock ---------------------------------------------------------------
+    def drone_time_ms(self, index: int) -> int:
+        """Drone ``index``'s clock (ms since its boot)."""
+        return int(self.boot_offsets_ms[index]) + int(np.floor(self.swarm.time * 1000.0))
+
+    # incoming ------------------------------------------------------------
+    def receive(self, index: int, header: int, data: bytes) -> list[crtp.Packet]:
+        """Immediate replies of drone ``index`` to one CRTP packet."""
+        try:
+            if not 0 <= index < self.count:
+                return []
+            return self._dispatch(index, int(header) & 0xFF, bytes(data)[: crtp.MAX_DATA])
+        except Exception:  # a simulator bug must not take the link down
+            logger.exception("drone %d: packet %02x %s dropped", index, header, bytes(data).hex())
+            return []
+
+    def _dispatch(self, index: int, header: int, data: bytes) -> list[crtp.Packet]:
+        if header == crtp.NULL_HEADER and not data:
+            return [(crtp.NULL_HEADER, b"")]
+        port, channel = crtp.split_header(header)
+        if port == crtp.PORT_LINK:
+            return platform.link(data, channel)
+        if port == crtp.PORT_PLATFORM:
+            return platform.platform(self.supervisor, index, channel, data)
+        if port == crtp.PORT_PARAM:
+            return self.params.handle(index, channel, data)
+        if port == crtp.PORT_LOG:
+            return self.logs[index].handle(channel, data, self.drone_time_ms(index))
+        if port == crtp.PORT_MEM:
+            return self.memory.handle(index, channel, data)
+        if port == crtp.PORT_SETPOINT_HL:
+            return self.hl.handle(index, data)
+        if port == crtp.PORT_SUPERVISOR:
+            return platform.supervisor(self.supervisor, index, channel, data)
+        if port == crtp.PORT_LOCALIZATION:
+            platform.localization(self.supervisor, index, channel, data)
+        elif port in (crtp.PORT_COMMANDER, crtp.PORT_SETPOINT_GENERIC):
+            platform.commander(self.swarm, index, port, channel, data)
+        return []
+
+    # outgoing ------------------------------------------------------------
+    def poll(self, index: int) -> list[crtp.Packet]:
+        """Asynchronous packets of drone ``index`` due at the swarm's current time."""
+        try:
+            if not 0 <= index < self.count:
+                return []
+            packets = self._banner(index)
+            service = self.logs[index]
+            if service.blocks:
+                now = self.drone_time_ms(index)
+                packets += service.due(now, lambda entry: self._log_value(index, entry))
+            return packets
+        except Exception:
+            logger.exception("drone %d: poll failed", index)
+            return []
+
+    def _banner(self, index: int) -> list[crtp.Packet]:
+        if not self._banner_pending[index]:
+            return []
+        self._banner_pending[index] = False
+        text = CONSOLE_BANNER.format(index=index).encode("ascii")
+        return [crtp.packet(crtp.PORT_CONSOLE, 0, text[i : i + crtp.MAX_DATA])
+                for i in range(0, len(text), crtp.MAX_DATA)]
+
+    def _log_value(self, index: int, entry: TocEntry) -> float:
+        """Current value of a log variable, one swarm.get per variable and time step."""
+        now = self.swarm.time
+        if now != self._cache_time:
+            self._cache_time = now
+            self._cache = {}
+        values = self._cache.get(entry.complete_name)
+        if values is None:
+            values = np.asarray(self.swarm.get(entry.complete_name), dtype=float)
+            self._cache[entry.complete_name] = values
+        return float(values[index])

@@ -1,0 +1,239 @@
+"""High-level commander port (8) of the simulated firmware.
+
+Parses the commands cflib 0.1.34 sends (takeoff/land 7/8 with yaw, stop 3,
+go_to 12, define_trajectory 6, start_trajectory 13) and the firmware's older and
+velocity variants (1, 2, 4, 5, 9, 10), and hands them to the swarm's high-level
+planner.  Every packet is answered, like the firmware's task does, with its
+first three bytes followed by the errno of the command: ``ENOEXEC`` for an
+unknown command, a trajectory id above 30, a compressed trajectory started with
+a time scale other than 1 or reversed, or trajectory bytes that do not decode.
+Spiral (11) and go_to's linear flag are not simulated (spiral answers
+``ENOEXEC``; go_to is always the smooth polynomial).  Packets too short for
+their command answer ``EINVAL`` and do nothing.
+
+Trajectories are decoded from the drone's own trajectory memory at start time,
+so what flies is what was uploaded: poly4d via ``trajectories.packing``
+(``unpack_poly4d``), compressed via ``unpack_compressed``.
+"""
+
+from __future__ import annotations
+
+import math
+import struct
+from dataclasses import dataclass
+
+from groundstation.sim import crtp
+from trajectories import packing
+from trajectories.polynomial import PiecewisePolynomial
+
+SET_GROUP_MASK = 0
+TAKEOFF = 1
+LAND = 2
+STOP = 3
+GO_TO = 4
+START_TRAJECTORY = 5
+DEFINE_TRAJECTORY = 6
+TAKEOFF_2 = 7
+LAND_2 = 8
+TAKEOFF_WITH_VELOCITY = 9
+LAND_WITH_VELOCITY = 10
+SPIRAL = 11
+GO_TO_2 = 12
+START_TRAJECTORY_2 = 13
+
+NUM_TRAJECTORIES = 31
+LOCATION_MEM = 1
+TYPE_POLY4D = 0
+TYPE_COMPRESSED = 1
+POLY4D_PIECE_BYTES = 132
+
+_FORMATS = {
+    SET_GROUP_MASK: "<B",
+    TAKEOFF: "<Bff",
+    LAND: "<Bff",
+    STOP: "<B",
+    GO_TO: "<BBfffff",
+    START_TRAJECTORY: "<BBBBf",
+    DEFINE_TRAJECTORY: "<BBBIB",
+    TAKEOFF_2: "<Bff?f",
+    LAND_2: "<Bff?f",
+    TAKEOFF_WITH_VELOCITY: "<Bf?f?f",
+    LAND_WITH_VELOCITY: "<Bf?f?f",
+    GO_TO_2: "<BBBfffff",
+    START_TRAJECTORY_2: "<BBBBBf",
+}
+
+
+@dataclass(frozen=True)
+class TrajectoryDefinition:
+    """define_trajectory record: where a trajectory lies in memory and its format."""
+
+    location: int
+    kind: int
+    offset: int
+    n_pieces: int
+
+
+def decode_trajectory(memory: bytes, definition: TrajectoryDefinition) -> PiecewisePolynomial:
+    """The trajectory a definition points at in a drone's trajectory memory.
+
+    Raises ValueError when the bytes are out of range or do not decode.
+    """
+    if definition.location != LOCATION_MEM or definition.offset >= len(memory):
+        raise ValueError("trajectory not in memory")
+    if definition.kind == TYPE_POLY4D:
+        end = definition.offset + definition.n_pieces * POLY4D_PIECE_BYTES
+        if end > len(memory):
+            raise ValueError("poly4d pieces run past the trajectory memory")
+        return packing.unpack_poly4d(bytes(memory[definition.offset : end]), definition.n_pieces)
+    if definition.kind == TYPE_COMPRESSED:
+        return packing.unpack_compressed(bytes(memory[definition.offset :]))
+    raise ValueError(f"unsupported trajectory type {definition.kind}")
+
+
+class HighLevelCommander:
+    """High-level commands for every drone; trajectory definitions kept per drone."""
+
+    def __init__(self, swarm: object, memory_of):
+        """``memory_of(index)`` returns drone ``index``'s trajectory memory bytes."""
+        self.swarm = swarm
+        self.memory_of = memory_of
+        self.definitions: dict[int, dict[int, TrajectoryDefinition]] = {}
+
+    def handle(self, index: int, data: bytes) -> list[crtp.Packet]:
+        """Reply of drone ``index`` to one high-level commander packet."""
+        if not data:
+            return []
+        result = self.execute(index, data[0], data[1:])
+        head = (bytes(data[:3]) + b"\0\0")[:3]
+        return [crtp.packet(crtp.PORT_SETPOINT_HL, 0, head + bytes([result & 0xFF]))]
+
+    def execute(self, index: int, command: int, body: bytes) -> int:
+        """Run one command on drone ``index``: errno (0 also when not in the group)."""
+        fmt = _FORMATS.get(command)
+        if fmt is None:
+            return crtp.ENOEXEC
+        size = struct.calcsize(fmt)
+        if len(body) < size:
+            return crtp.EINVAL
+        args = struct.unpack(fmt, body[:size])
+        handler = getattr(self, f"_cmd_{command}")
+        return handler(index, *args)
+
+    # helpers -------------------------------------------------------------
+    def _in_group(self, index: int, group_mask: int) -> bool:
+        if group_mask == 0:
+            return True
+        try:
+            mine = int(self.swarm.param(index, "hlCommander.groupmask"))
+        except (KeyError, ValueError, AttributeError):
+            return True  # let the swarm decide
+        return bool(mine & group_mask)
+
+    def _estimate_z(self, index: int) -> float:
+        try:
+            return float(self.swarm.get("stateEstimate.z")[index])
+        except (KeyError, ValueError, AttributeError, IndexError):
+            return 0.0
+
+    def _param(self, index: int, name: str, default: float) -> float:
+        try:
+            return float(self.swarm.param(index, name))
+        except (KeyError, ValueError, AttributeError):
+            return default
+
+    # commands ------------------------------------------------------------
+    def _cmd_0(self, index: int, group_mask: int) -> int:
+        try:
+            self.swarm.set_param(index, "hlCommander.groupmask", group_mask)
+        except (KeyError, ValueError):
+            return crtp.ENOEXEC
+        return 0
+
+    def _cmd_1(self, index: int, group_mask: int, height: float, duration: float) -> int:
+        self.swarm.hl_takeoff(index, height, duration, yaw=0.0, group_mask=group_mask)
+        return 0
+
+    def _cmd_2(self, index: int, group_mask: int, height: float, duration: float) -> int:
+        self.swarm.hl_land(index, height, duration, yaw=0.0, group_mask=group_mask)
+        return 0
+
+    def _cmd_3(self, index: int, group_mask: int) -> int:
+        self.swarm.hl_stop(index, group_mask=group_mask)
+        return 0
+
+    def _cmd_4(self, index, group_mask, relative, x, y, z, yaw, duration) -> int:
+        self.swarm.hl_go_to(index, (x, y, z), yaw, duration, relative=bool(relative),
+                            group_mask=group_mask)
+        return 0
+
+    def _cmd_5(self, index, group_mask, relative, reversed_, trajectory_id, time_scale) -> int:
+        return self._start(index, group_mask, relative, False, reversed_, trajectory_id,
+                           time_scale)
+
+    def _cmd_6(self, index, trajectory_id, location, kind, offset, n_pieces) -> int:
+        if trajectory_id >= NUM_TRAJECTORIES:
+            return crtp.ENOEXEC
+        definition = TrajectoryDefinition(location, kind, offset, n_pieces)
+        self.definitions.setdefault(index, {})[trajectory_id] = definition
+        return 0
+
+    def _cmd_7(self, index, group_mask, height, yaw, use_current_yaw, duration) -> int:
+        self.swarm.hl_takeoff(index, height, duration, yaw=None if use_current_yaw else yaw,
+                              group_mask=group_mask)
+        return 0
+
+    def _cmd_8(self, index, group_mask, height, yaw, use_current_yaw, duration) -> int:
+        self.swarm.hl_land(index, height, duration, yaw=None if use_current_yaw else yaw,
+                           group_mask=group_mask)
+        return 0
+
+    def _cmd_9(self, index, group_mask, height, relative, yaw, use_current, velocity) -> int:
+        if not self._in_group(index, group_mask):
+            return 0
+        z = self._estimate_z(index)
+        height = height + z if relative else height
+        velocity = velocity if velocity > 0 else self._param(index, "hlCommander.vtoff", 0.5)
+        self.swarm.hl_takeoff(index, height, abs(height - z) / velocity,
+                              yaw=None if use_current else yaw, group_mask=group_mask)
+        return 0
+
+    def _cmd_10(self, index, group_mask, height, relative, yaw, use_current, velocity) -> int:
+        if not self._in_group(index, group_mask):
+            return 0
+        z = self._estimate_z(index)
+        height = z - height if relative else height
+        velocity = velocity if velocity > 0 else self._param(index, "hlCommander.vland", 0.5)
+        self.swarm.hl_land(index, height, abs(height - z) / velocity,
+                           yaw=None if use_current else yaw, group_mask=group_mask)
+        return 0
+
+    def _cmd_12(self, index, group_mask, relative, linear, x, y, z, yaw, duration) -> int:
+        return self._cmd_4(index, group_mask, relative, x, y, z, yaw, duration)
+
+    def _cmd_13(self, index, group_mask, rel_pos, rel_yaw, reversed_, trajectory_id,
+                time_scale) -> int:
+        return self._start(index, group_mask, rel_pos, rel_yaw, reversed_, trajectory_id,
+                           time_scale)
+
+    def _start(self, index, group_mask, rel_pos, rel_yaw, reversed_, trajectory_id,
+               time_scale) -> int:
+        if not self._in_group(index, group_mask) or trajectory_id >= NUM_TRAJECTORIES:
+            return 0
+        definition = self.definitions.get(index, {}).get(trajectory_id)
+        if definition is None or definition.location != LOCATION_MEM:
+            return 0  # undefined trajectories are ignored, as in the firmware
+        if definition.kind == TYPE_COMPRESSED:
+            if time_scale != 1.0 or reversed_:
+                return crtp.ENOEXEC
+            rel_yaw = False  # the firmware aligns compressed trajectories by position only
+        if not math.isfinite(time_scale) or time_scale <= 0:
+            return crtp.EINVAL
+        try:
+            trajectory = decode_trajectory(self.memory_of(index), definition)
+        except Exception:  # any undecodable bytes: refuse, never raise into the link
+            return crtp.ENOEXEC
+        self.swarm.hl_start_trajectory(
+            index, trajectory, time_scale=time_scale, relative_position=bool(rel_pos),
+            relative_yaw=bool(rel_yaw), reversed=bool(reversed_), group_mask=group_mask)
+        return 0
