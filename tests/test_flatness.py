@@ -208,3 +208,14 @@ def test_properties_on_random_smooth_trajectories(seed, duration, scale):
     yaw_err = np.angle(np.exp(1j * (euler_zyx_from_rotation(R)[:, 2] - traj.evaluate(s.t).yaw)))
     assert np.all(np.abs(yaw_err[upright & ~s.singular]) < 1e-9)  # psi is the ZYX yaw (3.10)
     assert np.all(np.isfinite(s.torques))
+
+
+def test_long_inputs_processed_in_blocks_match_sample_by_sample():
+    traj = smooth_piece(11, duration=3.0, scale=2.0)
+    t = np.linspace(0.0, 3.0, 20_001)  # more than one internal block
+    whole = flat_to_state(traj.evaluate(t))
+    pick = np.array([0, 8191, 8192, 8193, 16_400, 20_000])
+    part = flat_to_state(traj.evaluate(t[pick]))
+    assert whole.rotation.shape == (20_001, 3, 3)
+    for name in ("thrust", "rotation", "body_rates", "torques", "rotor_thrusts", "singular"):
+        np.testing.assert_allclose(getattr(whole, name)[pick], getattr(part, name), atol=1e-12)
