@@ -199,7 +199,7 @@ def rest_to_rest(
     start = np.asarray(start, dtype=float).reshape(4)
     end = np.asarray(end, dtype=float).reshape(4)
     s = np.array([0.0, 0.0, 0.0, 0.0, 35.0, -84.0, 70.0, -20.0])  # 35s^4-84s^5+70s^6-20s^7
-    scale = duration ** -np.arange(N_COEFFS)
+    scale = float(duration) ** -np.arange(N_COEFFS)
     coeffs = np.zeros((1, 4, N_COEFFS))
     coeffs[0] = np.outer(end - start, s * scale)
     coeffs[0, :, 0] += start
