@@ -17,7 +17,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from . import link
-from .radio import ChannelConfig, RadioChannel
+from .radio import ChannelConfig, Direction, DirectionStats, RadioChannel
 from .runner import SimRunner
 
 
@@ -37,10 +37,43 @@ def make_simulator(
 
 
 @dataclass
+class SimRadio:
+    """One radio of a running simulator: its `RadioChannel` bound to the simulator clock."""
+
+    channel: RadioChannel
+    runner: SimRunner
+
+    @property
+    def config(self) -> ChannelConfig:
+        return self.channel.config
+
+    @property
+    def stats(self) -> dict[Direction, DirectionStats]:
+        return self.channel.stats
+
+    def broadcast(self, header: int, data: bytes) -> int:
+        """One slot to every drone of this radio, each with its own loss; copies delivered."""
+        return self.runner.broadcast(self.channel, header, bytes(data))
+
+    def link_quality(self, index: int) -> float:
+        with self.runner.lock:
+            return self.channel.link_quality(index)
+
+    def in_flight(self) -> int:
+        with self.runner.lock:
+            return self.channel.in_flight()
+
+    def backlog(self, direction: Direction) -> int:
+        with self.runner.lock:
+            return self.channel.backlog(self.runner.time, direction)
+
+
+@dataclass
 class SimHandle:
     """A running in-process simulator: ``uris``, ``swarm``, ``firmware``, ``runner``, ``radio``.
 
-    ``radios`` lists every radio channel (``radio`` is the first); drone i is on
+    ``radios`` lists every radio (`SimRadio`; ``radio`` is the first, with
+    ``radio.broadcast(header, data)`` and ``radio.stats``); drone i is on
     ``radios[i // drones_per_radio]``.
     """
 
@@ -48,14 +81,14 @@ class SimHandle:
     firmware: Any
     runner: SimRunner
     hub: link.SimLinkHub
-    radios: list[RadioChannel] = field(default_factory=list)
+    radios: list[SimRadio] = field(default_factory=list)
 
     @property
     def uris(self) -> list[str]:
         return self.hub.uris
 
     @property
-    def radio(self) -> RadioChannel:
+    def radio(self) -> SimRadio:
         return self.radios[0]
 
     def broadcast(self, header: int, data: bytes, radio: int = 0) -> int:
@@ -129,4 +162,4 @@ def start_with(
     link.register()
     link.set_current(hub)
     runner.start()
-    return SimHandle(swarm, firmware, runner, hub, radios)
+    return SimHandle(swarm, firmware, runner, hub, [SimRadio(r, runner) for r in radios])

@@ -47,6 +47,8 @@ SEND_TIMEOUT = 2.0  # wall s a send may wait for a full uplink queue (cflib's ra
 _STATS_PERIOD = 0.1  # wall s between link-quality reports ...
 _STATS_PACKETS = 20  # ... or this many sent packets, whichever comes first
 
+_WAKE = object()  # put into a link's queue by close() so a waiting receive returns at once
+
 _current: SimLinkHub | None = None
 _current_lock = threading.Lock()
 
@@ -166,7 +168,7 @@ class SimDriver(CRTPDriver):
         self._hub: SimLinkHub | None = None
         self._index: int | None = None
         self._radio = 0
-        self._in_queue: queue.Queue[CRTPPacket] = queue.Queue()
+        self._in_queue: queue.Queue[Any] = queue.Queue()
         self._error_cb: Callable[[str], Any] | None = None
         self._stats_cb: Callable[[dict], Any] | None = None
         self._last_stats = 0.0
@@ -212,19 +214,18 @@ class SimDriver(CRTPDriver):
         self._report_quality(hub)
 
     def receive_packet(self, wait: float = 0) -> CRTPPacket | None:
+        if self._closed:
+            return None
         try:
             if wait == 0:
-                return self._in_queue.get_nowait()
-            if wait > 0:
-                return self._in_queue.get(True, wait)
+                item = self._in_queue.get_nowait()
+            elif wait > 0:
+                item = self._in_queue.get(True, wait)
+            else:  # "forever": until a packet arrives or the link is closed
+                item = self._in_queue.get(True)
         except queue.Empty:
             return None
-        while not self._closed:  # wait < 0: "forever", but a closed link wakes up
-            try:
-                return self._in_queue.get(True, 0.1)
-            except queue.Empty:
-                continue
-        return None
+        return None if item is _WAKE else item
 
     def get_status(self) -> str:
         hub = current()
@@ -249,6 +250,7 @@ class SimDriver(CRTPDriver):
 
     def close(self) -> None:
         self._closed = True
+        self._in_queue.put(_WAKE)
         if self._hub is not None and self._index is not None:
             self._hub.release(self._index, self)
         self._error_cb = None
