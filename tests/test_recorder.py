@@ -1,0 +1,187 @@
+"""FlightRecorder: topics, schemas, time base, 24-bit wrap, non-blocking producers, attach."""
+
+from __future__ import annotations
+
+import json
+import threading
+
+import jsonschema
+import numpy as np
+import pytest
+from hypothesis import given
+from hypothesis import strategies as st
+from mcap.reader import make_reader
+
+from groundstation.telemetry import logplan
+from groundstation.telemetry.attach import LogAttachment
+from groundstation.telemetry.recorder import WRAP_MS, DroneClock, FlightRecorder
+from groundstation.telemetry.synthetic import synthetic_flight
+
+
+def _messages(path):
+    with open(path, "rb") as f:
+        reader = make_reader(f)
+        summary = reader.get_summary()
+        out = [(schema, channel, message) for schema, channel, message in reader.iter_messages()]
+    return summary, out
+
+
+@pytest.fixture(scope="module")
+def flight(tmp_path_factory):
+    path = tmp_path_factory.mktemp("rec") / "flight.mcap"
+    drones = synthetic_flight(str(path), drones=3, duration=6.0, boot_ms=WRAP_MS - 4000)
+    return path, drones
+
+
+def test_every_message_validates_against_its_schema(flight):
+    path, drones = flight
+    summary, messages = _messages(path)
+    validators = {}
+    for schema, _channel, message in messages:
+        if schema.id not in validators:
+            assert schema.encoding == "jsonschema"
+            validators[schema.id] = jsonschema.Draft202012Validator(json.loads(schema.data))
+        validators[schema.id].validate(json.loads(message.data))
+    topics = {c.topic for c in summary.channels.values()}
+    for d in drones:
+        for kind in ("state", "plan", "battery", "estimator", "link", "truth", "motors"):
+            assert f"/{d.name}/{kind}" in topics
+    assert {"/tf", "/events"} <= topics
+    names = {s.name for s in summary.schemas.values()}
+    assert {"cf.State", "foxglove.FrameTransform", "foxglove.SceneUpdate", "cf.Event"} <= names
+    assert all(c.compression == "zstd" for c in summary.chunk_indexes)
+
+
+def test_state_and_tf_carry_the_recorded_values_and_times(flight):
+    path, drones = flight
+    _summary, messages = _messages(path)
+    d = drones[1]
+    state = [(m.log_time, m.publish_time, json.loads(m.data))
+             for _s, c, m in messages if c.topic == f"/{d.name}/state"]
+    assert len(state) == len(d.time_ms)
+    xs = np.array([s[2]["x"] for s in state])
+    np.testing.assert_allclose(xs, d.estimate[:, 0], atol=1e-12)
+    t = np.array([s[2]["t"] for s in state])
+    assert np.all(np.diff(t) > 0), "drone time unwrapped across the 24-bit wrap"
+    assert t[-1] * 1000 > WRAP_MS
+    log_times = np.array([s[0] for s in state])
+    np.testing.assert_array_equal(log_times, np.round(t * 1000).astype(np.int64) * 1_000_000)
+    assert all(s[1] > 0 for s in state)
+    tf = [json.loads(m.data) for _s, c, m in messages if c.topic == "/tf"]
+    mine = [f for f in tf if f["child_frame_id"] == d.name]
+    assert len(mine) == len(state)
+    assert mine[0]["parent_frame_id"] == "world"
+    assert mine[5]["translation"]["y"] == pytest.approx(d.estimate[5, 1])
+
+
+def test_events_and_plan_land_in_the_drone_time_base(flight):
+    path, drones = flight
+    _summary, messages = _messages(path)
+    events = [(m.log_time, json.loads(m.data)) for _s, c, m in messages if c.topic == "/events"]
+    assert [e[1]["type"] for e in events] == ["takeoff", "start", "land"]
+    first_state = min(m.log_time for _s, c, m in messages if c.topic.endswith("/state"))
+    assert all(e[0] >= first_state for e in events)
+    plan = [json.loads(m.data) for _s, c, m in messages if c.topic == "/cf1/plan"]
+    assert len(plan) == 1
+    pts = plan[0]["entities"][0]["lines"][0]["points"]
+    assert len(pts) == len(drones[0].plan)
+
+
+@given(st.integers(0, WRAP_MS - 1),
+       st.lists(st.tuples(st.integers(1, 500), st.integers(0, 30)), min_size=1, max_size=200))
+def test_drone_clock_unwraps_monotone_sequences_with_small_reordering(start, steps):
+    clock, true = DroneClock(), start
+    assert clock.unwrap(start) == start
+    for step, back in steps:
+        true += step
+        assert clock.unwrap(true % WRAP_MS) == true
+        if back and true - back >= start:  # a slightly late packet
+            assert clock.unwrap((true - back) % WRAP_MS) == true - back
+
+
+def test_producers_never_wait_for_the_writer(tmp_path):
+    rec = FlightRecorder(str(tmp_path / "f.mcap"), ["cf1"], time_base="drone")
+    gate = threading.Event()
+    original = rec._emit
+
+    def slow_emit(*args):
+        gate.wait(10)
+        original(*args)
+
+    rec._emit = slow_emit  # the writer thread now blocks on its first message
+    for k in range(2000):  # would deadlock here if record_state waited for the writer
+        rec.record_state("cf1", 10 * k, {"x": float(k), "y": 0.0, "z": 0.0})
+    rec.event("note", detail="enqueued while the writer was stuck")
+    gate.set()
+    rec.close()
+    _summary, messages = _messages(tmp_path / "f.mcap")
+    xs = [json.loads(m.data)["x"] for _s, c, m in messages if c.topic == "/cf1/state"]
+    assert xs == [float(k) for k in range(2000)]
+
+
+def test_host_time_base_offsets_each_drone_at_its_first_packet(tmp_path):
+    now = [1_700_000_000_000_000_000]
+    rec = FlightRecorder(str(tmp_path / "h.mcap"), ["cf1", "cf2"], clock=lambda: now[0])
+    rec.record_state("cf1", 1000, {"x": 0.0, "y": 0.0, "z": 0.0})
+    rec.record_state("cf2", 90_000, {"x": 0.0, "y": 0.0, "z": 0.0})  # booted earlier
+    now[0] += 20_000_000
+    rec.record_state("cf1", 1020, {"x": 1.0, "y": 0.0, "z": 0.0})
+    rec.record_state("cf2", 90_020, {"x": 1.0, "y": 0.0, "z": 0.0})
+    rec.close()
+    _summary, messages = _messages(tmp_path / "h.mcap")
+    by = {}
+    for _s, c, m in messages:
+        if c.topic.endswith("/state"):
+            by.setdefault(c.topic, []).append(m.log_time)
+    assert by["/cf1/state"] == [now[0] - 20_000_000, now[0]]
+    assert by["/cf2/state"] == [now[0] - 20_000_000, now[0]]
+
+
+def test_attachment_decodes_blocks_counts_gaps_and_thins_slow_topics(tmp_path):
+    avail = {"stateEstimateZ.x": "int16_t", "stateEstimateZ.y": "int16_t",
+             "stateEstimateZ.z": "int16_t", "stateEstimateZ.quat": "uint32_t",
+             "ctrltargetZ.x": "int16_t", "ctrltargetZ.y": "int16_t", "ctrltargetZ.z": "int16_t",
+             "pm.vbatMV": "uint16_t"}
+    plan = logplan.plan_logging({"position": 50, "attitude": 50, "setpoint": 50, "battery": 5},
+                                available=avail)
+    assert len(plan.blocks) == 1 and plan.blocks[0].period_ms == 20
+    rec = FlightRecorder(str(tmp_path / "a.mcap"), ["cf1"], time_base="drone")
+    att = LogAttachment(rec, "cf1", plan, link_period_s=1.0)
+    quat = logplan.compress_quaternion(0.0, 0.0, np.sin(0.25), np.cos(0.25))  # yaw 0.5 rad
+    sent = [k for k in range(200) if k % 17 != 5]  # every 17th packet lost
+    for k in sent:
+        data = {"stateEstimateZ.x": 1000 + k, "stateEstimateZ.y": -250, "stateEstimateZ.z": 500,
+                "stateEstimateZ.quat": quat, "ctrltargetZ.x": 1000, "ctrltargetZ.y": -250,
+                "ctrltargetZ.z": 500, "pm.vbatMV": 3900}
+        att.on_data(20 * k, data, plan.blocks[0])
+    assert att.dropped == 200 // 17 + (1 if 200 % 17 > 5 else 0)
+    assert att.received == len(sent)
+    assert att.drone_time == pytest.approx(20 * sent[-1] / 1000)
+    rec.close()
+    _summary, messages = _messages(tmp_path / "a.mcap")
+    state = [json.loads(m.data) for _s, c, m in messages if c.topic == "/cf1/state"]
+    assert len(state) == len(sent)
+    assert state[3]["x"] == pytest.approx((1000 + sent[3]) / 1000)
+    assert state[0]["yaw"] == pytest.approx(0.5, abs=3e-3)
+    assert state[0]["sy"] == pytest.approx(-0.25)
+    battery = [json.loads(m.data) for _s, c, m in messages if c.topic == "/cf1/battery"]
+    assert 0.8 * 4000 / 200 <= len(battery) <= 1.2 * 4000 / 200  # 5 Hz over 4 s
+    assert battery[0]["vbat"] == pytest.approx(3.9)
+    link = [json.loads(m.data) for _s, c, m in messages if c.topic == "/cf1/link"]
+    assert link and link[-1]["dropped"] <= att.dropped and link[-1]["received"] <= att.received
+
+
+def test_wait_until_follows_drone_time():
+    plan = logplan.plan_logging({"position": 50}, available={
+        "stateEstimate.x": "float", "stateEstimate.y": "float", "stateEstimate.z": "float"})
+    att = LogAttachment(None, "cf1", plan)
+    assert att.wait_until(0.1, timeout=0.01) is False
+
+    def feed():
+        for k in range(20):
+            att.on_data(10 * k, {"stateEstimate.x": 0.0, "stateEstimate.y": 0.0,
+                                 "stateEstimate.z": 0.0}, plan.blocks[0])
+
+    threading.Thread(target=feed).start()
+    assert att.wait_until(0.15, timeout=5.0)
+    assert att.state["x"] == 0.0
