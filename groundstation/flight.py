@@ -1,0 +1,326 @@
+"""Synchronised swarm flight: checks, arm, take off, start together, wait, land.
+
+Every drone's trajectory is defined under the same id before the flight
+(`groundstation.upload`); one group-masked start command, sent as a
+broadcast, starts them all in the same radio slot (DESIGN.md §5).  All waits
+are on drone time with a wall-clock deadline.  Ctrl-C lands everyone; a
+second Ctrl-C stops the motors.
+"""
+
+from __future__ import annotations
+
+import struct
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from typing import Protocol
+
+import numpy as np
+
+from groundstation.monitor import DroneMonitor, MonitorTimeout
+from trajectories.polynomial import PiecewisePolynomial
+
+HL_PORT = 8
+HL_START_TRAJECTORY = 13
+START_REPEATS = 2  # broadcast copies of the start; each re-arms the start time
+START_SPACING = 0.002  # s between copies: bounds the skew a lost first copy causes
+TAKEOFF_TIME = 2.0  # s
+GOTO_TIME = 1.5  # s
+LAND_TIME = 2.0  # s
+TRACKING_LOST = 0.5  # m between estimate and setpoint: the drone is reported lost
+
+
+def crtp_header(port: int, channel: int) -> int:
+    """CRTP header byte: port<<4 | 0b11<<2 | channel (DESIGN.md §4)."""
+    return (port & 0x0F) << 4 | 0b11 << 2 | (channel & 0x03)
+
+
+def start_trajectory_packet(trajectory_id: int, group_mask: int = 0, time_scale: float = 1.0,
+                            relative_position: bool = False, relative_yaw: bool = False,
+                            reversed: bool = False) -> tuple[int, bytes]:
+    """The high-level commander's start_trajectory (`<BBBBBBf`) as (header, payload)."""
+    payload = struct.pack("<BBBBBBf", HL_START_TRAJECTORY, group_mask, relative_position,
+                          relative_yaw, reversed, trajectory_id, time_scale)
+    return crtp_header(HL_PORT, 0), payload
+
+
+class Broadcaster(Protocol):
+    """Delivers one CRTP packet to every drone of a radio in the same slot."""
+
+    def send(self, header: int, payload: bytes) -> None: ...
+
+
+@dataclass
+class FlightDrone:
+    """One drone of a flight: its link, its plan, its telemetry."""
+
+    name: str
+    scf: object  # cflib SyncCrazyflie, open
+    trajectory: PiecewisePolynomial
+    floor: np.ndarray  # (3,) where it stands before take-off, m
+    monitor: DroneMonitor
+    group_mask: int = 0
+    trajectory_id: int = 1
+
+    @property
+    def start(self) -> np.ndarray:
+        return self.trajectory.evaluate(0.0).position[0]
+
+    @property
+    def hl(self):
+        return self.scf.cf.high_level_commander
+
+
+@dataclass
+class DroneOutcome:
+    name: str
+    status: str = "ready"  # ready, flying, landed, failed, lost, missed-start, stopped
+    message: str = ""
+    start_ms: float | None = None  # drone clock when its trajectory started (estimated)
+    samples: list = field(default_factory=list)  # (drone_ms, wall_s, setpoint (3,))
+
+
+@dataclass
+class FlightReport:
+    outcomes: dict[str, DroneOutcome]
+    start_skew_ms: float | None = None
+    skew_source: str = "none"
+    interrupted: bool = False
+    events: list[tuple[float, str]] = field(default_factory=list)
+
+    @property
+    def ok(self) -> bool:
+        return not self.interrupted and all(o.status == "landed" for o in self.outcomes.values())
+
+
+@dataclass(frozen=True)
+class PreflightLimits:
+    min_battery: float = 3.6  # V
+    max_position_variance: float = 1e-2  # m^2
+    max_start_offset: float = 0.3  # m between the estimate and the planned floor start (xy)
+
+
+class FlightAborted(RuntimeError):
+    """Pre-flight checks failed; nothing took off.  The message names each drone."""
+
+
+def preflight(drones: Sequence[FlightDrone], limits: PreflightLimits,
+              wall_timeout: float = 5.0) -> list[str]:
+    """Problems that forbid take-off, one sentence per drone and check."""
+    problems = []
+    for d in drones:
+        try:
+            d.monitor.wait_first(wall_timeout)
+        except MonitorTimeout as exc:
+            problems.append(str(exc))
+            continue
+        v = d.monitor.values
+        vbat = v.get("pm.vbat")
+        if vbat is not None and vbat < limits.min_battery:
+            problems.append(f"{d.name}: battery {vbat:.2f} V below {limits.min_battery} V")
+        variance = max(v.get(f"kalman.varP{a}", 0.0) for a in "XYZ")
+        if variance > limits.max_position_variance:
+            problems.append(f"{d.name}: estimator not converged (position variance "
+                            f"{variance:.2e} m² > {limits.max_position_variance:.0e})")
+        offset = float(np.linalg.norm(d.monitor.position()[:2] - d.floor[:2]))
+        if not offset <= limits.max_start_offset:
+            problems.append(f"{d.name}: stands {offset:.2f} m from its planned start "
+                            f"{np.round(d.floor, 2).tolist()}")
+    return problems
+
+
+class SwarmFlight:
+    """Runs one synchronised flight; `run()` returns a FlightReport."""
+
+    def __init__(self, drones: Sequence[FlightDrone], broadcaster: Broadcaster,
+                 on_event: Callable[[str], None] | None = None,
+                 preflight_limits: PreflightLimits | None = None,
+                 wall_factor: float = 3.0) -> None:
+        self.drones = list(drones)
+        self.broadcaster = broadcaster
+        self.on_event = on_event or (lambda message: None)
+        self.preflight_limits = preflight_limits
+        self.wall_factor = wall_factor  # wall deadline = drone time × factor + slack
+        self.report = FlightReport({d.name: DroneOutcome(d.name) for d in self.drones})
+        for d in self.drones:
+            d.monitor.listeners.append(self._record_setpoint)
+
+    # -- helpers ---------------------------------------------------------------------------
+    def _event(self, message: str) -> None:
+        self.report.events.append((time.time(), message))
+        self.on_event(message)
+
+    def _record_setpoint(self, name: str, drone_ms: int, data: dict) -> None:
+        if "ctrltarget.x" in data:
+            sp = np.array([data["ctrltarget.x"], data["ctrltarget.y"], data["ctrltarget.z"]])
+            self.report.outcomes[name].samples.append((drone_ms, time.monotonic(), sp))
+
+    def _active(self) -> list[FlightDrone]:
+        bad = {"failed", "lost", "missed-start", "stopped"}
+        return [d for d in self.drones if self.report.outcomes[d.name].status not in bad]
+
+    def _wait(self, seconds: float) -> None:
+        """Wait ``seconds`` of drone time on every active drone; drop drones that go silent."""
+        targets = {d.name: d.monitor.drone_time_ms + int(seconds * 1000) for d in self._active()}
+        deadline = seconds * self.wall_factor + 3.0
+        for d in self._active():
+            try:
+                d.monitor.wait_for_time(targets[d.name], deadline)
+            except MonitorTimeout as exc:
+                self._fail(d, "lost", f"link lost: {exc}")
+            self._check_tracking(d)
+
+    def _check_tracking(self, d: FlightDrone) -> None:
+        error = float(np.linalg.norm(d.monitor.position() - d.monitor.setpoint()))
+        if error > TRACKING_LOST and self.report.outcomes[d.name].status == "flying":
+            self._fail(d, "lost", f"{error:.2f} m off its setpoint (crashed or lost tracking)")
+            try:
+                d.hl.land(0.0, LAND_TIME)
+            except Exception:
+                pass
+
+    def _fail(self, d: FlightDrone, status: str, message: str) -> None:
+        outcome = self.report.outcomes[d.name]
+        outcome.status, outcome.message = status, message
+        self._event(f"{d.name}: {message}")
+
+    def _each(self, action: Callable[[FlightDrone], None]) -> None:
+        for d in self._active():
+            try:
+                action(d)
+            except Exception as exc:  # a dead link must not stop the others
+                self._fail(d, "lost", f"command failed: {exc}")
+
+    # -- phases ----------------------------------------------------------------------------
+    def _takeoff(self) -> None:
+        self._event("arming")
+        self._each(lambda d: d.scf.cf.platform.send_arming_request(True))
+        self._wait(0.2)
+        self._event("takeoff")
+        for d in self._active():
+            self.report.outcomes[d.name].status = "flying"
+        self._each(lambda d: d.hl.takeoff(float(d.start[2]), TAKEOFF_TIME))
+        self._wait(TAKEOFF_TIME + 0.3)
+        yaw0 = {d.name: float(d.trajectory.evaluate(0.0).yaw[0]) for d in self.drones}
+        self._each(lambda d: d.hl.go_to(*map(float, d.start), yaw0[d.name], GOTO_TIME))
+        self._wait(GOTO_TIME + 0.5)
+
+    def _synchronised_start(self) -> None:
+        mask = 0
+        if all(d.group_mask for d in self.drones):
+            for d in self._active():
+                mask |= d.group_mask
+        trajectory_ids = {d.trajectory_id for d in self._active()}
+        if len(trajectory_ids) != 1:
+            raise ValueError(f"drones use different trajectory ids {sorted(trajectory_ids)}")
+        header, payload = start_trajectory_packet(trajectory_ids.pop(), group_mask=mask)
+        self._event(f"start (group mask {mask:#04x}, broadcast ×{START_REPEATS})")
+        for i in range(START_REPEATS):
+            self.broadcaster.send(header, payload)
+            if i + 1 < START_REPEATS:
+                time.sleep(START_SPACING)
+
+    def _verify_started(self) -> None:
+        """A drone whose setpoint has not moved when its trajectory should have did not start."""
+        for d in self._active():
+            onset = motion_onset(d.trajectory)
+            if onset is None:
+                continue
+            outcome = self.report.outcomes[d.name]
+            outcome.start_ms = estimate_start_ms(d.trajectory, outcome.samples)
+        for d in self._active():
+            outcome = self.report.outcomes[d.name]
+            if motion_onset(d.trajectory) is not None and outcome.start_ms is None:
+                self._fail(d, "missed-start", "did not receive the synchronised start; landing it")
+                try:
+                    d.hl.land(0.0, LAND_TIME)
+                except Exception:
+                    pass
+
+    def _land(self) -> None:
+        self._event("land")
+        self._each(lambda d: d.hl.land(float(d.floor[2]), LAND_TIME))
+        self._wait(LAND_TIME + 0.5)
+        self._each(lambda d: d.hl.stop())
+        for d in self._active():
+            self.report.outcomes[d.name].status = "landed"
+
+    def stop_motors(self) -> None:
+        """Emergency: motors off on every drone, now."""
+        self._event("emergency stop")
+        for d in self.drones:
+            try:
+                d.scf.cf.localization.send_emergency_stop()
+                d.hl.stop()
+            except Exception:
+                pass
+            self.report.outcomes[d.name].status = "stopped"
+
+    def run(self) -> FlightReport:
+        if self.preflight_limits is not None:
+            problems = preflight(self.drones, self.preflight_limits)
+            if problems:
+                raise FlightAborted("pre-flight checks failed:\n  " + "\n  ".join(problems))
+        try:
+            self._takeoff()
+            self._synchronised_start()
+            longest = max(d.trajectory.duration for d in self._active())
+            # every drone should be moving by then (departure delays included)
+            first_check = max(max(1.0, (motion_onset(d.trajectory) or 0) + 0.6)
+                              for d in self._active())
+            self._wait(min(first_check, longest))
+            self._verify_started()
+            self._wait(max(longest - first_check, 0.0) + 0.3)
+            self._land()
+        except KeyboardInterrupt:
+            self.report.interrupted = True
+            self._event("interrupted: landing everyone (Ctrl-C again stops the motors)")
+            try:
+                self._land()
+            except KeyboardInterrupt:
+                self.stop_motors()
+        return self.report
+
+
+def motion_onset(traj: PiecewisePolynomial, threshold: float = 0.05) -> float | None:
+    """First time (s) the trajectory is ``threshold`` m from its start; None if never."""
+    t = np.arange(0.0, traj.duration, 0.005)
+    d = np.linalg.norm(traj.evaluate(t).position - traj.evaluate(0.0).position, axis=1)
+    moved = np.nonzero(d > threshold)[0]
+    return float(t[moved[0]]) if moved.size else None
+
+
+def estimate_start_ms(traj: PiecewisePolynomial, samples: list,
+                      threshold: float = 0.05) -> float | None:
+    """Drone-clock time the trajectory started, from logged setpoints.
+
+    Takes the first setpoint sample ``threshold`` m from the start, finds the
+    trajectory time t* with the same displacement (monotonic early on) and
+    returns its drone time minus t*: sub-millisecond with float setpoints.
+    """
+    start = traj.evaluate(0.0).position[0]
+    t = np.arange(0.0, traj.duration, 0.0005)
+    displacement = np.linalg.norm(traj.evaluate(t).position - start, axis=1)
+    for drone_ms, _wall, setpoint in samples:
+        d = float(np.linalg.norm(setpoint - start))
+        if d > threshold:
+            k = int(np.argmax(displacement >= d))
+            if k == 0:
+                return None
+            t_star = np.interp(d, displacement[k - 1:k + 1], t[k - 1:k + 1])
+            return drone_ms - 1000.0 * t_star
+    return None
+
+
+def clock_offsets_ms(outcomes: dict[str, DroneOutcome]) -> dict[str, float]:
+    """Per drone: wall ms minus drone ms, the minimum over samples (least-delayed packet)."""
+    return {name: min(1000.0 * wall - drone for drone, wall, _ in o.samples)
+            for name, o in outcomes.items() if o.samples}
+
+
+def measured_skew_ms(report: FlightReport) -> float | None:
+    """Spread of the estimated start times on one time base (ms), from telemetry alone."""
+    offsets = clock_offsets_ms(report.outcomes)
+    starts = [o.start_ms + offsets[n] for n, o in report.outcomes.items()
+              if o.start_ms is not None and n in offsets]
+    return float(max(starts) - min(starts)) if len(starts) > 1 else None
