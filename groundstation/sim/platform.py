@@ -120,7 +120,20 @@ class SupervisorState:
         self.armed[index] = False
 
     def bitfield(self, index: int) -> int:
-        """The 16-bit supervisor state word of drone ``index``."""
+        """The 16-bit supervisor state word of drone ``index``.
+
+        The swarm's ``supervisor.info`` log variable when it has one (with the
+        locked bit of an emergency stop), otherwise derived from its flags.
+        """
+        try:
+            word = int(np.asarray(self.swarm.get("supervisor.info"))[index])
+        except (KeyError, ValueError, AttributeError, IndexError, TypeError):
+            return self._derived_bitfield(index)
+        if self.locked[index]:
+            word = (word | 1 << BIT_IS_LOCKED) & ~(1 << BIT_CAN_BE_ARMED | 1 << BIT_CAN_FLY)
+        return word & 0xFFFF
+
+    def _derived_bitfield(self, index: int) -> int:
         crashed = _flag(self.swarm, "crashed", index)
         locked = bool(self.locked[index])
         armed = self.is_armed(index)
