@@ -97,16 +97,15 @@ def serve(count: int, base_port: int, host: str, loss: float, latency: float,
     except OSError as exc:
         raise OperationalError(f"cannot serve on {host}: {exc}") from exc
     stop = threading.Event()
-    previous = signal.signal(signal.SIGTERM, lambda *_: stop.set())
+    previous = {sig: signal.signal(sig, lambda *_: stop.set())
+                for sig in (signal.SIGINT, signal.SIGTERM)}
     try:
         _announce(console, Table, handle, as_json, loss, latency, speed)
-        try:
-            while not stop.wait(0.5):
-                pass
-        except KeyboardInterrupt:
+        while not stop.wait(0.5):
             pass
     finally:
-        signal.signal(signal.SIGTERM, previous)
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
         handle.close()
     console.print(f"[bold]stopped[/] {count} simulated Crazyflie(s) "
                   f"after {handle.runner.time:.1f} s simulated")
