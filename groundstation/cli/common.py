@@ -1,0 +1,109 @@
+"""Options shared by the commands that talk to drones (upload, fly, params, log, swarm).
+
+    @click.command()
+    @swarm_options
+    def command(swarm_spec: SwarmSpec, ...):
+        with open_swarm(swarm_spec) as swarm, connect(swarm) as links:
+            ...
+
+``--swarm SWARM.toml`` and ``--sim N`` are mutually exclusive and one is
+required; ``--sim-loss``, ``--sim-latency``, ``--sim-speed`` and
+``--sim-seed`` shape the in-process simulator's radio and clock.
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import click
+
+from groundstation.swarm import (
+    ConnectError,
+    Connections,
+    Swarm,
+    SwarmConfigError,
+    connect_all,
+    load_swarm,
+    sim_swarm,
+)
+
+from .errors import InputError, OperationalError
+
+
+@dataclass(frozen=True)
+class SwarmSpec:
+    """Where the drones come from: a swarm.toml or N in-process simulated drones."""
+
+    path: Path | None = None
+    sim: int | None = None
+    sim_loss: float = 0.0
+    sim_latency_ms: float = 0.0
+    sim_speed: float = 1.0
+    sim_seed: int = 0
+
+    @property
+    def is_sim(self) -> bool:
+        return self.sim is not None
+
+
+def swarm_options(func: Callable[..., Any]) -> Callable[..., Any]:
+    """Add ``--swarm PATH`` | ``--sim N`` (+ simulator knobs); pass ``swarm_spec: SwarmSpec``."""
+
+    @functools.wraps(func)
+    def wrapper(*args: Any, swarm_path, sim, sim_loss, sim_latency, sim_speed, sim_seed,
+                **kwargs: Any) -> Any:
+        if (swarm_path is None) == (sim is None):
+            raise click.UsageError("give exactly one of --swarm SWARM.toml or --sim N")
+        spec = SwarmSpec(path=Path(swarm_path) if swarm_path else None, sim=sim,
+                         sim_loss=sim_loss, sim_latency_ms=sim_latency,
+                         sim_speed=math.inf if sim_speed == 0 else sim_speed, sim_seed=sim_seed)
+        return func(*args, swarm_spec=spec, **kwargs)
+
+    options = [
+        click.option("--swarm", "swarm_path", type=click.Path(dir_okay=False),
+                     help="swarm.toml: the real (or UDP-simulated) drones to use."),
+        click.option("--sim", type=click.IntRange(1, 256), default=None,
+                     help="Use N in-process simulated drones (sim://0..N-1) instead."),
+        click.option("--sim-loss", type=click.FloatRange(0.0, 0.95), default=0.0,
+                     show_default=True, help="Simulated radio: loss probability per attempt."),
+        click.option("--sim-latency", type=click.FloatRange(min=0.0), default=0.0,
+                     show_default=True, help="Simulated radio: one-way latency (ms)."),
+        click.option("--sim-speed", type=click.FloatRange(min=0.0), default=1.0,
+                     show_default=True,
+                     help="Simulated time / wall time (0: as fast as possible)."),
+        click.option("--sim-seed", type=int, default=0, show_default=True,
+                     help="Seed of the simulator's randomness."),
+    ]
+    for option in reversed(options):
+        wrapper = option(wrapper)
+    return wrapper
+
+
+def open_swarm(spec: SwarmSpec,
+               initial_positions: Sequence[Sequence[float]] | None = None) -> Swarm:
+    """The `Swarm` of ``spec`` (a context manager; closes the simulator it started).
+
+    ``initial_positions`` place simulated drones (m, on the floor); ignored for
+    ``--swarm``.  Bad files raise `InputError` (exit 2).
+    """
+    try:
+        if spec.path is not None:
+            return load_swarm(spec.path)
+        return sim_swarm(spec.sim, initial_positions=initial_positions, loss=spec.sim_loss,
+                         latency_ms=spec.sim_latency_ms, speed=spec.sim_speed,
+                         seed=spec.sim_seed)
+    except SwarmConfigError as exc:
+        raise InputError(str(exc)) from exc
+
+
+def connect(swarm: Swarm, timeout: float = 10.0, wait_params: bool = True) -> Connections:
+    """`connect_all` with failures as `OperationalError` (exit 1) naming each drone."""
+    try:
+        return connect_all(swarm, timeout=timeout, wait_params=wait_params)
+    except ConnectError as exc:
+        raise OperationalError(str(exc)) from exc

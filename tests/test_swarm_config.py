@@ -1,0 +1,143 @@
+"""swarm.toml parsing (DESIGN.md §3), the --swarm/--sim options, and connecting with deadlines."""
+
+import math
+import textwrap
+
+import click
+import pytest
+from click.testing import CliRunner
+
+from groundstation.cli.common import SwarmSpec, open_swarm, swarm_options
+from groundstation.cli.errors import InputError
+from groundstation.swarm import (
+    ConnectError,
+    SwarmConfigError,
+    SwarmDrone,
+    connect_all,
+    load_swarm,
+    parse_swarm,
+    toc_cache_dir,
+)
+
+GOOD = """
+[all]
+firmware_profile = "mellinger"
+log_rate_hz = 50
+[drones.cf1]
+uri = "radio://0/80/2M/E7E7E7E701"
+group = 1
+initial_position = [0.0, 0.0, 0.0]
+[drones.cf2]
+uri = "radio://0/80/2M/E7E7E7E702"
+log_rate_hz = 20
+initial_position = [0.5, 0, 0]
+"""
+
+
+def write(tmp_path, text, name="swarm.toml"):
+    path = tmp_path / name
+    path.write_text(textwrap.dedent(text))
+    return path
+
+
+def test_all_settings_are_overridden_per_drone(tmp_path):
+    swarm = load_swarm(write(tmp_path, GOOD))
+    assert swarm.names == ["cf1", "cf2"]
+    cf1, cf2 = swarm["cf1"], swarm["cf2"]
+    assert cf1 == SwarmDrone("cf1", "radio://0/80/2M/E7E7E7E701", 1, (0.0, 0.0, 0.0),
+                             "mellinger", 50.0)
+    assert (cf2.group, cf2.log_rate_hz, cf2.firmware_profile) == (0, 20.0, "mellinger")
+    assert cf2.initial_position == (0.5, 0.0, 0.0)
+    assert (cf1.group_mask, cf2.group_mask) == (0b10, 0b01)
+    with pytest.raises(KeyError, match="cf3"):
+        swarm["cf3"]
+
+
+@pytest.mark.parametrize(
+    ("text", "match"),
+    [
+        ('[drones.cf1]\nuri = "radio://0/80/2M/E7E7E7E701"\n'
+         '[drones.cf2]\nuri = "radio://0/80/2M/E7E7E7E701"\n', r"cf2.*already used by drone cf1"),
+        ('[drones.cf1]\nuri = "sim://0"\ngroup = 8\n', r"drones.cf1.*group is a bit index 0..7"),
+        ('[drones.cf1]\nuri = "sim://0"\ngroup = true\n', r"group"),
+        ('[drones.cf1]\nuri = "sim://0"\ncolour = "red"\n', r"drones.cf1.*unknown key.*colour"),
+        ('[all]\nuri = "sim://0"\n[drones.cf1]\nuri = "sim://1"\n', r"\[all\].*unknown key.*uri"),
+        ('[drones.cf1]\nuri = 7\n', r"drones.cf1.*uri must be"),
+        ('[drones.cf1]\ngroup = 1\n', r"drones.cf1.*uri is required"),
+        ('[drones.cf1]\nuri = "sim://0"\ninitial_position = [0, 0]\n', r"initial_position"),
+        ('[drones.cf1]\nuri = "sim://0"\ninitial_position = [0, "a", 0]\n', r"finite number"),
+        ('[drones.cf1]\nuri = "sim://0"\nlog_rate_hz = 500\n', r"log_rate_hz must be within"),
+        ('[all]\nlog_rate_hz = "fast"\n[drones.cf1]\nuri = "sim://0"\n', r"\[all\].*finite"),
+        ('[all]\nfirmware_profile = "x"\n', r"no drones"),
+        ('[drone.cf1]\nuri = "sim://0"\n', r"unknown table.*drone"),
+        ('[drones."1x"]\nuri = "sim://0"\n', r"names"),
+        ("[drones.cf1\n", r"not valid TOML"),
+    ],
+)
+def test_bad_files_name_file_and_drone(tmp_path, text, match):
+    path = write(tmp_path, text, name="bad.toml")
+    with pytest.raises(SwarmConfigError, match=match) as info:
+        load_swarm(path)
+    assert "bad.toml" in str(info.value)
+
+
+def test_missing_file_is_a_config_error(tmp_path):
+    with pytest.raises(SwarmConfigError, match="cannot read"):
+        load_swarm(tmp_path / "nope.toml")
+
+
+def test_parse_swarm_accepts_a_document():
+    swarm = parse_swarm({"drones": {"a": {"uri": "udp://127.0.0.1:19850", "group": 7}}}, "doc")
+    assert swarm.drones[0].group_mask == 128 and swarm.source == "doc"
+
+
+def test_toc_cache_dir_follows_xdg(monkeypatch, tmp_path):
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path))
+    assert toc_cache_dir() == tmp_path / "cf" / "toc"
+    monkeypatch.delenv("XDG_CACHE_HOME")
+    monkeypatch.setenv("HOME", str(tmp_path / "home"))
+    assert toc_cache_dir() == tmp_path / "home" / ".cache" / "cf" / "toc"
+
+
+# ------------------------------------------------------------------ CLI options
+
+
+@click.command()
+@swarm_options
+def probe(swarm_spec: SwarmSpec) -> None:
+    click.echo(repr(swarm_spec))
+
+
+def test_swarm_and_sim_are_mutually_exclusive_and_required(tmp_path):
+    runner = CliRunner()
+    both = runner.invoke(probe, ["--swarm", str(write(tmp_path, GOOD)), "--sim", "2"])
+    assert both.exit_code == 2 and "exactly one" in both.output
+    neither = runner.invoke(probe, [])
+    assert neither.exit_code == 2 and "exactly one" in neither.output
+    ok = runner.invoke(probe, ["--sim", "3", "--sim-loss", "0.2", "--sim-speed", "0"])
+    assert ok.exit_code == 0, ok.output
+    assert "sim=3" in ok.output and "sim_loss=0.2" in ok.output and "sim_speed=inf" in ok.output
+
+
+def test_open_swarm_turns_config_errors_into_input_errors(tmp_path):
+    path = write(tmp_path, '[drones.cf1]\nuri = "sim://0"\ngroup = 9\n')
+    with pytest.raises(InputError, match="group"):
+        open_swarm(SwarmSpec(path=path))
+    assert open_swarm(SwarmSpec(path=write(tmp_path, GOOD, "ok.toml"))).names == ["cf1", "cf2"]
+
+
+# ------------------------------------------------------------------ connecting
+
+
+def test_connect_reports_each_failed_drone_without_hanging(tmp_path):
+    drones = [SwarmDrone("cf1", "nosuch://x"), SwarmDrone("cf2", "udp://127.0.0.1:1")]
+    with pytest.raises(ConnectError) as info:
+        connect_all(drones, timeout=1.0, cache_dir=str(tmp_path))
+    assert set(info.value.errors) == {"cf1", "cf2"}
+    assert "cf1" in str(info.value) and "cf2" in str(info.value)
+    assert "nosuch://x" in info.value.errors["cf1"] or "driver" in info.value.errors["cf1"]
+
+
+def test_connect_refuses_duplicate_names():
+    with pytest.raises(ValueError, match="duplicate"):
+        connect_all([SwarmDrone("a", "sim://0"), SwarmDrone("a", "sim://1")], timeout=math.inf)
