@@ -20,7 +20,7 @@ from cflib.crtp.udpdriver import UdpDriver
 
 from groundstation.sim import inprocess, link
 from groundstation.sim.link import SimDriver, SimLinkError
-from groundstation.sim.radio import UP, ChannelConfig, RadioChannel
+from groundstation.sim.radio import DOWN, UP, ChannelConfig, RadioChannel
 from groundstation.sim.runner import SimRunner
 from groundstation.sim.udp import PortInUse, UdpServer, serve_with
 
@@ -340,3 +340,98 @@ def test_udp_close_leaves_no_threads():
     assert {"cf-sim-udp", "cf-sim-clock"} <= _threads()
     handle.close()
     assert not {"cf-sim-udp", "cf-sim-clock"} & _threads()
+
+
+# ---- end to end: cflib's SyncCrazyflie against the simulated firmware ------------------
+@pytest.fixture
+def real_sim():
+    pytest.importorskip("groundstation.sim.swarm", reason="simulated physics not built yet")
+    pytest.importorskip("groundstation.sim.firmware", reason="simulated firmware not built yet")
+
+
+def _open(uri: str, timeout: float = 30.0):
+    """SyncCrazyflie.open_link with a deadline (cflib itself waits forever)."""
+    from cflib.crazyflie import Crazyflie
+    from cflib.crazyflie.syncCrazyflie import SyncCrazyflie
+
+    scf = SyncCrazyflie(uri, cf=Crazyflie(rw_cache=None))
+    failure: list[BaseException] = []
+
+    def opener() -> None:
+        try:
+            scf.open_link()
+        except BaseException as exc:  # reported below, in the test's thread
+            failure.append(exc)
+
+    thread = threading.Thread(target=opener, daemon=True)
+    thread.start()
+    thread.join(timeout)
+    if thread.is_alive():
+        scf.cf.close_link()
+        raise AssertionError(f"{uri}: no connection within {timeout} s")
+    if failure:
+        raise failure[0]
+    return scf
+
+
+def _param_round_trip(scf, swarm, index: int) -> None:
+    """Read a parameter the simulator holds, write another and see the drone take it."""
+    controller = scf.cf.param.get_value("stabilizer.controller", timeout=10)
+    assert int(controller) == int(swarm.param(index, "stabilizer.controller"))
+    scf.cf.param.set_value("hlCommander.vtoff", 0.25)
+    deadline = time.monotonic() + 10
+    while swarm.param(index, "hlCommander.vtoff") != pytest.approx(0.25):
+        assert time.monotonic() < deadline, "parameter write never reached the drone"
+        time.sleep(0.01)
+
+
+def test_sync_crazyflie_over_sim_reads_and_writes_parameters(real_sim):
+    with inprocess.start_inprocess(2, speed=4.0) as sim:
+        scf = _open(sim.uris[1])
+        try:
+            _param_round_trip(scf, sim.swarm, 1)
+        finally:
+            scf.close_link()
+        assert sim.radio.stats[UP].lost == 0
+
+
+def test_sync_crazyflie_over_udp_reads_and_writes_parameters(real_sim):
+    from groundstation.sim.udp import serve
+
+    with serve(2, base_port=0, speed=4.0) as sim:
+        scf = _open(sim.uris[0])
+        try:
+            _param_round_trip(scf, sim.swarm, 0)
+        finally:
+            scf.close_link()
+
+
+def test_sim_link_with_20_percent_loss_still_connects(real_sim):
+    with inprocess.start_inprocess(1, loss=0.2, speed=4.0, seed=5) as sim:
+        scf = _open(sim.uris[0], timeout=60.0)
+        try:
+            _param_round_trip(scf, sim.swarm, 0)
+        finally:
+            scf.close_link()
+        up, down = sim.radio.stats[UP], sim.radio.stats[DOWN]
+    assert up.attempts > up.offered and down.attempts > down.offered  # retransmissions happened
+
+
+def test_log_stream_over_sim_carries_increasing_drone_time(real_sim):
+    from cflib.crazyflie.log import LogConfig
+
+    with inprocess.start_inprocess(1, speed=4.0) as sim:
+        scf = _open(sim.uris[0])
+        got: list[int] = []
+        config = LogConfig(name="z", period_in_ms=10)
+        config.add_variable("stateEstimate.z", "float")
+        config.data_received_cb.add_callback(lambda ts, data, conf: got.append(ts))
+        try:
+            scf.cf.log.add_config(config)
+            config.start()
+            assert sim.runner.wait(lambda: len(got) >= 20, 20.0)
+            config.stop()
+        finally:
+            scf.close_link()
+    assert got == sorted(got)
+    assert min(b - a for a, b in zip(got, got[1:], strict=False)) >= 10
