@@ -34,6 +34,9 @@ class FakeSwarm:
         self.armed = np.zeros(self.count, dtype=bool)
         self.hl_state = ["idle"] * self.count
 
+    def step(self, duration: float) -> None:
+        self.time += duration
+
     def get(self, name: str) -> np.ndarray:
         return self.values[name].copy()
 
