@@ -1,0 +1,168 @@
+"""Flight report picture (``cf log plot``): planned vs flown path, error, battery, estimator.
+
+Layout: top view (x–y, planned dashed, flown solid, start ○ end ■) beside altitude over time;
+below, tracking error over time, battery voltage, and estimator position standard deviation; a
+one-line-per-drone table of the summary numbers at the bottom.  Times are seconds since the
+recording started (all drones on one axis); the grey band marks the flight window.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from groundstation.analysis.reader import Flight, read_flight
+from groundstation.analysis.summary import DroneSummary, summarise
+from groundstation.telemetry.topics import drone_color, plan_points
+
+
+def _t(flight: Flight, data) -> np.ndarray:
+    return (data.log_time - flight.start_ns) / 1e9
+
+
+def _fmt(value, unit: str = "", scale: float = 1.0, digits: int = 1) -> str:
+    return "–" if value is None else f"{value * scale:.{digits}f}{unit}"
+
+
+def _top_view(ax, flight: Flight, rows) -> None:
+    for i, drone in enumerate(flight.drones):
+        color = drone_color(i)
+        plan = flight.get(drone, "plan")
+        if plan is not None and len(plan):
+            p = plan_points(plan.messages[0])
+            ax.plot(p[:, 0], p[:, 1], "-", color=color, lw=6, alpha=0.22, solid_capstyle="round")
+            ax.plot(p[:, 0], p[:, 1], "--", color=color, lw=0.9, alpha=0.9)
+        state = flight.get(drone, "state")
+        if state is None or not len(state):
+            continue
+        x, y = state.column("x"), state.column("y")
+        ax.plot(x, y, "-", color=color, lw=1.6, label=drone)
+        ax.plot(x[0], y[0], "o", color=color, mfc="white", ms=7)
+        ax.plot(x[-1], y[-1], "s", color=color, ms=6)
+    ax.set_aspect("equal", adjustable="datalim")
+    ax.set_xlabel("x [m]")
+    ax.set_ylabel("y [m]")
+    ax.set_title("Top view — planned (wide, dashed) vs flown; ○ start ■ end")
+    ax.grid(alpha=0.3)
+    ax.legend(loc="best", fontsize=8, ncol=2)
+
+
+def _window(ax, rows) -> None:
+    wins = [r.window for r in rows if r.window]
+    if wins:
+        ax.axvspan(min(w[0] for w in wins), max(w[1] for w in wins), color="0.92", zorder=0)
+
+
+def _altitude(ax, flight: Flight, rows) -> None:
+    _window(ax, rows)
+    for i, drone in enumerate(flight.drones):
+        state = flight.get(drone, "state")
+        if state is None or not len(state):
+            continue
+        t = _t(flight, state)
+        ax.plot(t, state.column("z"), color=drone_color(i), lw=1.4, label=f"{drone} estimate")
+        if state.has("sz"):
+            ax.plot(t, state.column("sz"), "--", color=drone_color(i), lw=1.0)
+    ax.set_ylabel("z [m]")
+    ax.set_title("Altitude — setpoint (dashed) vs estimate")
+    ax.grid(alpha=0.3)
+
+
+def _error(ax, flight: Flight, rows) -> None:
+    _window(ax, rows)
+    for i, drone in enumerate(flight.drones):
+        state = flight.get(drone, "state")
+        if state is None or not state.has("sx"):
+            continue
+        t = _t(flight, state)
+        err = np.linalg.norm(np.column_stack([state.column(a) - state.column("s" + a)
+                                              for a in "xyz"]), axis=1)
+        ax.plot(t, err * 1000, color=drone_color(i), lw=1.0, label=drone)
+        truth = flight.get(drone, "truth")
+        if truth is not None and len(truth) > 1:
+            tt = _t(flight, truth)
+            ref = np.column_stack([np.interp(tt, t, state.column("s" + a)) for a in "xyz"])
+            true = np.column_stack([truth.column(a) for a in "xyz"])
+            ax.plot(tt, np.linalg.norm(true - ref, axis=1) * 1000, ":", color=drone_color(i),
+                    lw=1.0)
+    ax.set_ylabel("error [mm]")
+    ax.set_title("Tracking error |setpoint − estimate| (dotted: vs truth)")
+    ax.grid(alpha=0.3)
+
+
+def _battery(ax, flight: Flight, rows) -> None:
+    _window(ax, rows)
+    for i, drone in enumerate(flight.drones):
+        bat = flight.get(drone, "battery")
+        if bat is not None and len(bat):
+            ax.plot(_t(flight, bat), bat.column("vbat"), color=drone_color(i), lw=1.2)
+    ax.set_ylabel("battery [V]")
+    ax.set_xlabel("time [s]")
+    ax.set_title("Battery voltage")
+    ax.grid(alpha=0.3)
+
+
+def _estimator(ax, flight: Flight, rows) -> None:
+    _window(ax, rows)
+    any_data = False
+    for i, drone in enumerate(flight.drones):
+        est = flight.get(drone, "estimator")
+        if est is None or not len(est):
+            continue
+        var = np.column_stack([est.column(n) for n in ("varPX", "varPY", "varPZ")])
+        ax.semilogy(_t(flight, est), np.sqrt(np.nanmax(var, axis=1)) * 1000,
+                    color=drone_color(i), lw=1.2)
+        any_data = True
+    ax.set_ylabel("σ position [mm]")
+    ax.set_xlabel("time [s]")
+    ax.set_title("Estimator: largest position std. dev.")
+    ax.grid(alpha=0.3, which="both")
+    if not any_data:
+        ax.text(0.5, 0.5, "no estimator log", transform=ax.transAxes, ha="center")
+
+
+def _table(ax, rows: list[DroneSummary]) -> None:
+    ax.axis("off")
+    header = ["drone", "RMSE", "max err", "E₁ (4.5)", "E₁ rel (4.6)", "vs truth", "start skew",
+              "V min", "sag", "sat.", "dropped"]
+    cells = [[r.drone, _fmt(r.rmse, " mm", 1e3), _fmt(r.max_error, " mm", 1e3),
+              _fmt(r.e1, " m·s", 1, 3), _fmt(r.e1_relative, "", 1, 2),
+              _fmt(r.truth_rmse, " mm", 1e3), _fmt(r.start_skew, " ms", 1e3),
+              _fmt(r.battery_min, " V", 1, 2), _fmt(r.battery_sag, " V", 1, 2),
+              _fmt(r.motor_saturation, " %", 100), _fmt(r.log_drop_share, " %", 100)]
+             for r in rows]
+    table = ax.table(cellText=cells, colLabels=header, loc="center", cellLoc="center")
+    table.auto_set_font_size(False)
+    table.set_fontsize(9)
+    table.scale(1, 1.3)
+    for i in range(len(rows)):
+        table[i + 1, 0].get_text().set_color(drone_color(i))
+        table[i + 1, 0].get_text().set_fontweight("bold")
+
+
+def plot_report(path: str, out: str, title: str | None = None) -> str:
+    """Render the report of ``path`` to ``out`` (PNG, SVG or PDF by extension)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    flight = read_flight(path)
+    rows = summarise(flight)
+    fig = plt.figure(figsize=(15, 11), constrained_layout=True)
+    grid = fig.add_gridspec(4, 3, height_ratios=[1.2, 1.2, 1.0, 0.22 + 0.09 * len(rows)])
+    _top_view(fig.add_subplot(grid[0:2, 0]), flight, rows)
+    alt = fig.add_subplot(grid[0, 1:])
+    _altitude(alt, flight, rows)
+    _error(fig.add_subplot(grid[1, 1:], sharex=alt), flight, rows)
+    _battery(fig.add_subplot(grid[2, 0:2], sharex=alt), flight, rows)
+    _estimator(fig.add_subplot(grid[2, 2], sharex=alt), flight, rows)
+    _table(fig.add_subplot(grid[3, :]), rows)
+    if title is None:
+        from pathlib import Path
+
+        span = max((r.duration or 0.0) for r in rows) if rows else 0.0
+        title = f"Flight report — {Path(path).name}: {len(rows)} drones, {span:.1f} s"
+    fig.suptitle(title, fontsize=13, fontweight="bold")
+    fig.savefig(out, dpi=110)
+    plt.close(fig)
+    return out
