@@ -27,6 +27,7 @@ from groundstation.swarm import (
     Connections,
     Swarm,
     SwarmConfigError,
+    SwarmDrone,
     connect_all,
     load_swarm,
     sim_swarm,
@@ -101,7 +102,8 @@ def open_swarm(spec: SwarmSpec,
         raise InputError(str(exc)) from exc
 
 
-def connect(swarm: Swarm, timeout: float = 10.0, wait_params: bool = True) -> Connections:
+def connect(swarm: Swarm | Sequence[SwarmDrone], timeout: float = 10.0,
+            wait_params: bool = True) -> Connections:
     """`connect_all` with failures as `OperationalError` (exit 1) naming each drone."""
     try:
         return connect_all(swarm, timeout=timeout, wait_params=wait_params)

@@ -1,0 +1,103 @@
+"""``cf upload PLAN.json (--swarm SWARM.toml | --sim N) [--format ...]``: pack, write, verify."""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+
+import click
+
+from groundstation.upload import RETRIES, pack_plans, upload_all
+from trajectories.packing import PackingError
+from trajectories.polynomial import PiecewisePolynomial
+
+from .common import SwarmSpec, connect, open_swarm, swarm_options
+from .errors import InputError, OperationalError
+
+PLAN_FORMAT = "cf-plan/1"
+
+
+def load_plan_trajectories(path: Path) -> tuple[dict[str, PiecewisePolynomial], dict[str, str]]:
+    """Trajectory and packing format (from the plan, default auto) per drone of a plan.json."""
+    try:
+        document = json.loads(Path(path).read_text())
+    except OSError as exc:
+        raise InputError(f"{path}: cannot read: {exc.strerror or exc}") from exc
+    except json.JSONDecodeError as exc:
+        raise InputError(f"{path}: not valid JSON: {exc}") from exc
+    if not isinstance(document, dict) or not isinstance(document.get("drones"), list):
+        raise InputError(f"{path}: expected a cf-plan document with a 'drones' list")
+    if document.get("format", PLAN_FORMAT) != PLAN_FORMAT:
+        raise InputError(f"{path}: format {document['format']!r} is not {PLAN_FORMAT}")
+    trajectories, formats = {}, {}
+    for k, drone in enumerate(document["drones"]):
+        name = drone.get("name", f"cf{k + 1}") if isinstance(drone, dict) else None
+        if not isinstance(name, str) or name in trajectories:
+            raise InputError(f"{path}: drones[{k}] needs a unique name")
+        try:
+            trajectories[name] = PiecewisePolynomial.from_plan_pieces(drone["pieces"])
+        except (KeyError, TypeError, ValueError) as exc:
+            raise InputError(f"{path}: drone {name}: bad pieces: {exc}") from exc
+        packing = drone.get("packing") or {}
+        formats[name] = packing.get("format", "auto") if isinstance(packing, dict) else "auto"
+    if not trajectories:
+        raise InputError(f"{path}: the plan has no drones")
+    return trajectories, formats
+
+
+@click.command(name="upload")
+@click.argument("plan", type=click.Path(dir_okay=False, path_type=Path))
+@swarm_options
+@click.option("--format", "fmt", type=click.Choice(["auto", "poly4d", "compressed"]),
+              default=None, help="Packing format (default: the plan's choice, else auto).")
+@click.option("--retries", type=click.IntRange(0, 20), default=RETRIES, show_default=True,
+              help="Extra attempts per memory block before a drone fails.")
+@click.option("--timeout", type=click.FloatRange(min=0.1), default=10.0, show_default=True,
+              help="Connection deadline (s).")
+@click.option("--json", "as_json", is_flag=True, help="Print one JSON result on stdout.")
+def command(plan: Path, swarm_spec: SwarmSpec, fmt: str | None, retries: int, timeout: float,
+            as_json: bool) -> None:
+    """Pack each drone's trajectory, write it to its memory, read it back, define it.
+
+    Memory that already holds the same bytes is not rewritten.  Exit 1 when a
+    drone cannot be reached or fails verification after the retries.
+    """
+    trajectories, formats = load_plan_trajectories(plan)
+    try:
+        plans = {}
+        for name, traj in trajectories.items():
+            plans.update(pack_plans({name: traj}, fmt or formats[name]))
+    except PackingError as exc:
+        raise InputError(f"{plan}: {exc}") from exc
+    with open_swarm(swarm_spec) as swarm:
+        missing = [n for n in plans if n not in swarm.names]
+        if missing:
+            raise InputError(f"{plan}: drone(s) {', '.join(missing)} not in the swarm "
+                             f"({', '.join(swarm.names)})")
+        drones = [swarm[n] for n in plans]
+        with connect(drones, timeout=timeout, wait_params=False) as links:
+            results = upload_all(links, plans, retries=retries, show_progress=True)
+    failed = [r for r in results.values() if not r.ok]
+    if as_json:
+        json.dump({"ok": not failed, "drones": [r.to_json() for r in results.values()]},
+                  sys.stdout, indent=2)
+        sys.stdout.write("\n")
+    _summary(results.values())
+    if failed:
+        raise OperationalError("; ".join(r.error or f"{r.name}: not verified" for r in failed))
+
+
+def _summary(results) -> None:
+    from rich.console import Console
+    from rich.table import Table
+
+    table = Table(title="upload")
+    for column in ("drone", "format", "bytes", "written", "s", "retries", "result"):
+        table.add_column(column)
+    for r in results:
+        kinds = ",".join(sorted({d.format for d in r.definitions})) or "-"
+        state = "skipped (same bytes)" if r.skipped and r.ok else "ok" if r.ok else "FAILED"
+        table.add_row(r.name, kinds, str(r.bytes), str(r.written), f"{r.seconds:.2f}",
+                      str(r.retries), state)
+    Console(stderr=True).print(table)

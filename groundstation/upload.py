@@ -1,0 +1,390 @@
+"""Write packed trajectories into each drone's trajectory memory, verified (DESIGN.md §1, §4).
+
+Per drone: lay its trajectories out in the 4096-byte memory (`trajectories.packing.layout`),
+then, block by block through cflib's memory API (``cf.mem.read`` / ``cf.mem.write``,
+which split into 24-byte packets):
+
+1. compare: read the memory from address 0 while it matches the image; when it
+   all matches the write is *skipped*;
+2. from the first differing block on, write each block and read it back; a
+   block that times out, is refused or reads back different is written again,
+   at most ``retries`` times, then the drone fails with a message naming it;
+3. only then define the trajectories (``HighLevelCommander.define_trajectory``
+   with the exact piece count and format type; compressed data ends in its own
+   terminator), so a shorter trajectory never runs into stale pieces.
+
+cflib waits forever for a missing memory ack, so every request here waits on an
+`Event` with a timeout, and a timed-out request is withdrawn from cflib's queues
+(its resend timer cancelled) before it is retried.  Drones upload in parallel
+threads; progress (bytes, speed, retries) is a rich bar per drone on stderr.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass, field
+
+from cflib.crazyflie.mem import MemoryElement
+
+from trajectories.packing import (
+    MEMORY_SIZE,
+    PackedTrajectory,
+    PackingError,
+    layout,
+    memory_image,
+    pack,
+)
+from trajectories.polynomial import PiecewisePolynomial
+
+BLOCK_SIZE = 240  # bytes per timed request: 10 radio packets of 24 bytes
+BLOCK_TIMEOUT = 2.0  # s for one block (cflib resends a lost memory packet after 1 s)
+RETRIES = 3  # extra attempts per block before the drone fails
+DEFINE_REPEATS = 2  # define_trajectory has no ack; it is idempotent, so send it twice
+FIRST_TRAJECTORY_ID = 1
+_MEM_PORT = 4
+_HEADER_READ = (_MEM_PORT << 4) | (3 << 2) | 1
+_HEADER_WRITE = (_MEM_PORT << 4) | (3 << 2) | 2
+
+
+class UploadError(RuntimeError):
+    """A drone's upload failed; the message names the drone."""
+
+
+@dataclass(frozen=True)
+class Definition:
+    """One ``define_trajectory(id, offset, n_pieces, type)``."""
+
+    trajectory_id: int
+    offset: int
+    n_pieces: int
+    type_code: int
+    format: str
+
+
+@dataclass
+class UploadResult:
+    """Outcome for one drone: ``bytes`` of its image, ``written`` of them sent."""
+
+    name: str
+    bytes: int = 0
+    written: int = 0
+    seconds: float = 0.0
+    retries: int = 0
+    skipped: bool = False
+    verified: bool = False
+    error: str | None = None
+    definitions: list[Definition] = field(default_factory=list)
+
+    @property
+    def ok(self) -> bool:
+        return self.error is None and self.verified
+
+    def to_json(self) -> dict:
+        return {
+            "name": self.name, "ok": self.ok, "bytes": self.bytes, "written": self.written,
+            "seconds": round(self.seconds, 4), "retries": self.retries, "skipped": self.skipped,
+            "verified": self.verified, "error": self.error,
+            "trajectories": [d.__dict__ for d in self.definitions],
+        }
+
+
+# ------------------------------------------------------------------ timed memory
+
+
+class TimedMemory:
+    """cflib memory requests on one drone's trajectory memory, each with a timeout."""
+
+    def __init__(self, cf, memory, name: str) -> None:
+        self._cf = cf
+        self._memory = memory
+        self.name = name
+        self._event = threading.Event()
+        self._expect: tuple[str, int] | None = None
+        self._outcome: tuple[bool, bytes] = (False, b"")
+        handler = cf.mem
+        handler.mem_write_cb.add_callback(self._written)
+        handler.mem_write_failed_cb.add_callback(self._write_failed)
+        handler.mem_read_cb.add_callback(self._read)
+        handler.mem_read_failed_cb.add_callback(self._read_failed)
+
+    @classmethod
+    def of(cls, scf, name: str) -> TimedMemory:
+        memories = scf.cf.mem.get_mems(MemoryElement.TYPE_TRAJ)
+        if not memories:
+            raise UploadError(f"{name}: no trajectory memory (firmware without the high-level "
+                              "commander?)")
+        return cls(scf.cf, memories[0], name)
+
+    @property
+    def size(self) -> int:
+        return int(self._memory.size) or MEMORY_SIZE
+
+    def close(self) -> None:
+        handler = self._cf.mem
+        for caller, cb in ((handler.mem_write_cb, self._written),
+                           (handler.mem_write_failed_cb, self._write_failed),
+                           (handler.mem_read_cb, self._read),
+                           (handler.mem_read_failed_cb, self._read_failed)):
+            try:
+                caller.remove_callback(cb)
+            except ValueError:
+                pass
+
+    # cflib callbacks (incoming-packet thread)
+    def _finish(self, kind: str, mem, addr: int, ok: bool, data: bytes = b"") -> None:
+        if mem.id == self._memory.id and self._expect == (kind, addr):
+            self._outcome = (ok, bytes(data))
+            self._event.set()
+
+    def _written(self, mem, addr):
+        self._finish("write", mem, addr, True)
+
+    def _write_failed(self, mem, addr):
+        self._finish("write", mem, addr, False)
+
+    def _read(self, mem, addr, data):
+        self._finish("read", mem, addr, True, data)
+
+    def _read_failed(self, mem, addr, data=b""):
+        self._finish("read", mem, addr, False)
+
+    def _request(self, kind: str, addr: int, start: Callable[[], object], timeout: float) -> bytes:
+        self._event.clear()
+        self._expect = (kind, addr)
+        start()
+        finished = self._event.wait(timeout)
+        self._expect = None
+        if not finished:
+            self._withdraw()
+            raise TimeoutError(f"{self.name}: memory {kind} at {addr} not acknowledged within "
+                               f"{timeout:g} s")
+        ok, data = self._outcome
+        if not ok:
+            self._withdraw()
+            raise OSError(f"{self.name}: memory {kind} at {addr} refused by the drone")
+        return data
+
+    def write(self, addr: int, data: bytes, timeout: float = BLOCK_TIMEOUT) -> None:
+        self._request("write", addr,
+                      lambda: self._cf.mem.write(self._memory, addr, data, flush_queue=True),
+                      timeout)
+
+    def read(self, addr: int, length: int, timeout: float = BLOCK_TIMEOUT) -> bytes:
+        data = self._request("read", addr,
+                             lambda: self._cf.mem.read(self._memory, addr, length), timeout)
+        if len(data) != length:
+            raise OSError(f"{self.name}: read {len(data)} of {length} bytes at {addr}")
+        return data
+
+    def _withdraw(self) -> None:
+        """Forget an unanswered request in cflib (0.1.x internals), so retries can start.
+
+        cflib keeps a stuck write at the head of its queue and resends it every
+        second forever; a stuck read blocks every later read of the memory.
+        """
+        handler, mem_id = self._cf.mem, self._memory.id
+        with handler._write_requests_lock:
+            handler._write_requests.pop(mem_id, None)
+        handler._read_requests.pop(mem_id, None)
+        patterns = getattr(self._cf, "_answer_patterns", {})
+        for pattern in list(patterns):
+            if len(pattern) > 1 and pattern[0] in (_HEADER_READ, _HEADER_WRITE) \
+                    and pattern[1] == mem_id:
+                timer = patterns.pop(pattern, None)
+                if timer is not None:
+                    timer.cancel()
+
+
+# ------------------------------------------------------------------ one drone
+
+
+def plan_memory(items: Sequence[PackedTrajectory], memory_size: int = MEMORY_SIZE,
+                first_id: int = FIRST_TRAJECTORY_ID) -> tuple[bytes, list[Definition]]:
+    """Memory image and trajectory definitions (ids ``first_id``...) for one drone."""
+    offsets = layout(items, memory_size=memory_size)
+    definitions = [Definition(first_id + k, offset, item.n_pieces, item.type_code, item.format)
+                   for k, (item, offset) in enumerate(zip(items, offsets, strict=True))]
+    return memory_image(items, offsets), definitions
+
+
+def upload_drone(
+    scf,
+    name: str,
+    items: Sequence[PackedTrajectory],
+    first_id: int = FIRST_TRAJECTORY_ID,
+    retries: int = RETRIES,
+    block_timeout: float = BLOCK_TIMEOUT,
+    progress: Callable[[str, int, int, int], None] | None = None,
+) -> UploadResult:
+    """Upload ``items`` to one open drone (``SyncCrazyflie``); never raises for link faults."""
+    began = time.monotonic()
+    result = UploadResult(name=name)
+    memory = None
+    try:
+        memory = TimedMemory.of(scf, name)
+        image, definitions = plan_memory(items, memory.size, first_id)
+        result.bytes = len(image)
+        _transfer(memory, image, result, retries, block_timeout, progress)
+        _define(scf.cf.high_level_commander, definitions)
+        result.definitions = definitions
+        result.verified = True
+    except PackingError as exc:
+        result.error = f"{name}: {exc}"
+    except (UploadError, TimeoutError, OSError) as exc:
+        result.error = str(exc) if str(exc).startswith(name) else f"{name}: {exc}"
+    finally:
+        if memory is not None:
+            memory.close()
+        result.seconds = time.monotonic() - began
+    return result
+
+
+def _blocks(size: int, start: int = 0) -> list[tuple[int, int]]:
+    return [(a, min(a + BLOCK_SIZE, size)) for a in range(start, size, BLOCK_SIZE)]
+
+
+def _transfer(memory: TimedMemory, image: bytes, result: UploadResult, retries: int,
+              timeout: float, progress) -> None:
+    total = len(image)
+    report = progress or (lambda *a: None)
+    first_diff = total
+    for a, b in _blocks(total):  # 1. compare while equal
+        current = _attempt(memory, result, retries, lambda a=a, b=b: memory.read(a, b - a,
+                                                                                  timeout))
+        if current != image[a:b]:
+            first_diff = a
+            break
+        report(result.name, b, total, result.retries)
+    if first_diff == total:
+        result.skipped = True
+        report(result.name, total, total, result.retries)
+        return
+    for a, b in _blocks(total, first_diff):  # 2. write and verify each block
+        chunk = image[a:b]
+
+        def write_and_check(a=a, chunk=chunk) -> None:
+            memory.write(a, chunk, timeout)
+            if memory.read(a, len(chunk), timeout) != chunk:
+                raise OSError(f"{memory.name}: block at {a} reads back different")
+
+        _attempt(memory, result, retries, write_and_check)
+        result.written += b - a
+        report(result.name, b, total, result.retries)
+
+
+def _attempt(memory: TimedMemory, result: UploadResult, retries: int, action):
+    for attempt in range(retries + 1):
+        try:
+            return action()
+        except (TimeoutError, OSError) as exc:
+            if attempt == retries:
+                raise UploadError(f"{memory.name}: upload failed after {retries} retries: "
+                                  f"{exc}") from exc
+            result.retries += 1
+
+
+def _define(commander, definitions: Sequence[Definition]) -> None:
+    for _ in range(DEFINE_REPEATS):
+        for d in definitions:
+            commander.define_trajectory(d.trajectory_id, d.offset, d.n_pieces, type=d.type_code)
+
+
+# ------------------------------------------------------------------ the swarm
+
+
+def pack_plans(
+    trajectories: Mapping[str, Sequence[PiecewisePolynomial] | PiecewisePolynomial],
+    fmt: str = "auto",
+) -> dict[str, list[PackedTrajectory]]:
+    """Pack every drone's trajectories; `PackingError` names the drone."""
+    packed = {}
+    for name, trajs in trajectories.items():
+        trajs = [trajs] if isinstance(trajs, PiecewisePolynomial) else list(trajs)
+        try:
+            packed[name] = [pack(t, fmt) for t in trajs]
+            layout(packed[name])
+        except PackingError as exc:
+            raise PackingError(f"{name}: {exc}") from exc
+    return packed
+
+
+def upload_all(
+    links: Mapping[str, object],
+    plans: Mapping[str, Sequence[PackedTrajectory]],
+    first_id: int = FIRST_TRAJECTORY_ID,
+    retries: int = RETRIES,
+    block_timeout: float = BLOCK_TIMEOUT,
+    show_progress: bool = True,
+    console=None,
+) -> dict[str, UploadResult]:
+    """Upload ``plans[name]`` to ``links[name]`` for every drone in parallel.
+
+    Returns a result per drone (check ``.ok``); a drone without a link fails.
+    Each drone's work is bounded by its block timeouts and retries.
+    """
+    results: dict[str, UploadResult] = {}
+    with _progress_display(plans, show_progress, console) as report:
+        def run(name: str) -> None:
+            results[name] = upload_drone(links[name], name, plans[name], first_id, retries,
+                                         block_timeout, report)
+
+        threads = []
+        for name in plans:
+            if name not in links:
+                results[name] = UploadResult(name=name, error=f"{name}: not connected")
+                continue
+            threads.append(threading.Thread(target=run, args=(name,), name=f"upload-{name}",
+                                            daemon=True))
+        for thread in threads:
+            thread.start()
+        for thread in threads:
+            thread.join()
+    return {name: results[name] for name in plans}
+
+
+class _progress_display:
+    """A rich bar per drone on stderr (bytes, speed, retries); a no-op when disabled."""
+
+    def __init__(self, plans, enabled: bool, console) -> None:
+        self._enabled = enabled
+        self._plans = plans
+        self._console = console
+        self._progress = None
+        self._tasks: dict[str, int] = {}
+        self._lock = threading.Lock()
+
+    def __enter__(self):
+        if not self._enabled:
+            return None
+        from rich.console import Console
+        from rich.progress import (
+            BarColumn,
+            DownloadColumn,
+            Progress,
+            TextColumn,
+            TimeElapsedColumn,
+            TransferSpeedColumn,
+        )
+
+        self._progress = Progress(
+            TextColumn("[bold]{task.description}"), BarColumn(), DownloadColumn(),
+            TransferSpeedColumn(), TextColumn("retries {task.fields[retries]}"),
+            TimeElapsedColumn(), console=self._console or Console(stderr=True),
+            transient=False,
+        )
+        self._progress.start()
+        for name in self._plans:
+            self._tasks[name] = self._progress.add_task(name, total=None, retries=0)
+        return self._report
+
+    def _report(self, name: str, done: int, total: int, retries: int) -> None:
+        with self._lock:
+            self._progress.update(self._tasks[name], completed=done, total=total,
+                                  retries=retries)
+
+    def __exit__(self, *exc) -> None:
+        if self._progress is not None:
+            self._progress.stop()
+
