@@ -43,6 +43,8 @@ class VehicleModel:
             "arm_length": "Greiff 2017, A.1",
             "rotor_speed_max": "Greiff 2017, 4 and DESIGN.md §6",
             "inertia": "Förster 2015, ETH Zürich (Crazyflie 2.0 identification)",
+            "thrust_map_omega": "Greiff 2017, A.1 Table A.1 (beta_0 = beta_1 = 0)",
+            "thrust_map_duty": "Greiff 2017, A.1 Table A.1 (beta_0 = 0)",
         },
         compare=False,
     )
@@ -95,6 +97,32 @@ class VehicleModel:
         """Per-rotor thrusts k Omega_i^2 (N) for wrenches [T, tau] of shape (..., 4)."""
         omega_sq = np.asarray(wrench) @ self.inverse_mixer().T
         return self.thrust_coefficient * omega_sq
+
+    def thrust_from_rotor_speed(self, rotor_speed):
+        """Collective thrust T(Omega) = beta_2 Omega^2 of 4 rotors at ``rotor_speed`` rad/s, N.
+
+        (A.1) with beta_0 = beta_1 = 0, Table A.1; k = beta_2 / 4 (A.2).
+        """
+        return self.thrust_map_omega * np.square(rotor_speed)
+
+    def rotor_speed_from_thrust(self, thrust):
+        """Inverse of `thrust_from_rotor_speed`: rad/s for a collective thrust (N >= 0)."""
+        return np.sqrt(np.asarray(thrust, dtype=float) / self.thrust_map_omega)
+
+    def thrust_from_duty(self, duty):
+        """Collective thrust T(d) = 0.35 d + 0.26 d^2 for PWM duty cycle d in [0, 1], N.
+
+        (A.1) fitted to duty cycle with beta_0 = 0, Table A.1.
+        """
+        b1, b2 = self.thrust_map_duty
+        d = np.asarray(duty, dtype=float)
+        return b1 * d + b2 * d * d
+
+    def duty_from_thrust(self, thrust):
+        """Inverse of `thrust_from_duty` (positive root): duty cycle for a thrust in N."""
+        b1, b2 = self.thrust_map_duty
+        t = np.asarray(thrust, dtype=float)
+        return (np.sqrt(b1 * b1 + 4.0 * b2 * t) - b1) / (2.0 * b2)
 
     def with_(self, **changes) -> VehicleModel:
         return replace(self, **changes)
