@@ -213,4 +213,4 @@ def test_localization_supervisor_and_setpoint_stop(sim, tmp_path):
     assert extpos[0]["position"].tolist() == [0.5, -0.25, 1.0]
     assert extpos[1]["quaternion"].tolist() == [1.0, 0.0, 0.0, 0.0]
     assert sim.swarm.armed[0] and not sim.swarm.armed[1]
-    wait_until(lambda: "stop" in sim.swarm.names())  # close_link's zero-thrust setpoint
+    wait_until(lambda: "stop_motors" in sim.swarm.names())  # close_link's zero-thrust setpoint

@@ -521,6 +521,24 @@ def test_hl_define_errors_and_undefined_or_garbage_trajectories(fw, swarm):
     assert "start" not in swarm.names()
 
 
+def test_hl_planner_refusals_answer_one(fw, swarm):
+    swarm.refuse = {"takeoff", "land"}
+    swarm.values["hlCommander.groupmask"][:] = [1, 2, 2]
+    assert hl(fw, struct.pack("<BBff?f", 7, 0, 1.0, 0.0, True, 2.0)) == 1
+    assert hl(fw, struct.pack("<BBff?f", 8, 2, 0.0, 0.0, True, 2.0)) == 0  # not its group
+    assert hl(fw, struct.pack("<BBff?f", 8, 2, 0.0, 0.0, True, 2.0), 1) == 1
+
+
+def test_hl_velocity_variants_use_estimate_and_default_speeds(fw, swarm):
+    swarm.values["stateEstimate.z"][:] = [0.2, 0.2, 0.2]
+    assert hl(fw, struct.pack("<BBf?f?f", 9, 0, 0.8, True, 0.0, True, 0.0)) == 0
+    assert hl(fw, struct.pack("<BBf?f?f", 10, 0, 0.1, False, 1.0, False, 0.25)) == 0
+    (_, _, takeoff), (_, _, land) = swarm.calls
+    assert takeoff["height"] == pytest.approx(1.0) and takeoff["yaw"] is None
+    assert takeoff["duration"] == pytest.approx(0.8 / 0.5)  # hlCommander.vtoff
+    assert land["height"] == pytest.approx(0.1) and land["duration"] == pytest.approx(0.4)
+
+
 def test_hl_set_group_mask_command(fw, swarm):
     assert hl(fw, struct.pack("<BB", 0, 0b100), 1) == 0
     assert swarm.param(1, "hlCommander.groupmask") == 0b100
@@ -540,7 +558,12 @@ def test_external_position_pose_and_setpoint_stops(fw, swarm):
     send(fw, CRTPPort.COMMANDER_GENERIC, 0, struct.pack("<B", 0), 2)
     send(fw, CRTPPort.COMMANDER, 0, struct.pack("<fffH", 0, 0, 0, 30000), 2)  # ignored
     send(fw, CRTPPort.COMMANDER, 0, struct.pack("<fffH", 0, 0, 0, 0), 2)  # close_link's
-    assert swarm.names()[2:] == ["notify_setpoint_stop", "stop", "stop"]
+    send(fw, CRTPPort.COMMANDER_GENERIC, 0, struct.pack("<Bffff", 7, 1.0, 2.0, 0.5, 90.0), 1)
+    send(fw, CRTPPort.COMMANDER_GENERIC, 0, struct.pack("<Bffff", 8, 1.0, 0, 0, 0), 1)  # ignored
+    assert swarm.names()[2:] == ["notify_setpoint_stop", "stop_motors", "stop_motors",
+                                 "position_setpoint"]
+    expected = {"position": (1.0, 2.0, 0.5), "yaw": pytest.approx(np.pi / 2)}
+    assert swarm.calls[-1][1:] == (1, expected)
 
 
 def test_console_banner_once(swarm):

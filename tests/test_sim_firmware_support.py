@@ -26,6 +26,7 @@ class FakeSwarm:
     logs: list[VarSpec] = field(default_factory=list)
     time: float = 0.0
     calls: list[tuple] = field(default_factory=list)
+    refuse: set[str] = field(default_factory=set)  # high-level methods that refuse (planner)
 
     def __post_init__(self) -> None:
         self.values = {s.name: np.full(self.count, s.default, dtype=float)
@@ -54,7 +55,7 @@ class FakeSwarm:
         return group_mask == 0 or bool(group_mask & mine)
 
     def _record(self, method: str, index: int, group_mask: int = 0, **kwargs) -> bool:
-        applied = self._mask_ok(index, group_mask)
+        applied = self._mask_ok(index, group_mask) and method not in self.refuse
         if applied:
             self.calls.append((method, index, {"group_mask": group_mask, **kwargs}))
         return applied
@@ -78,6 +79,12 @@ class FakeSwarm:
         return self._record("start", index, group_mask, trajectory=trajectory,
                             time_scale=time_scale, relative_position=relative_position,
                             relative_yaw=relative_yaw, reversed=reversed)
+
+    def stop_motors(self, index):
+        self.calls.append(("stop_motors", index, {}))
+
+    def set_position_setpoint(self, index, position, yaw=0.0):
+        self.calls.append(("position_setpoint", index, {"position": tuple(position), "yaw": yaw}))
 
     def external_position(self, index, position, quaternion=None):
         self.calls.append(("extpos", index, {"position": np.asarray(position),

@@ -75,7 +75,8 @@ class SimFirmware:
     # clock ---------------------------------------------------------------
     def drone_time_ms(self, index: int) -> int:
         """Drone ``index``'s clock (ms since its boot)."""
-        return int(self.boot_offsets_ms[index]) + int(np.floor(self.swarm.time * 1000.0))
+        # the epsilon keeps sums of clock steps (0.002 + 0.002 + ...) on their millisecond
+        return int(self.boot_offsets_ms[index]) + int(np.floor(self.swarm.time * 1000.0 + 1e-3))
 
     # incoming ------------------------------------------------------------
     def receive(self, index: int, header: int, data: bytes) -> list[crtp.Packet]:

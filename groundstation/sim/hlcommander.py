@@ -4,7 +4,8 @@ Parses the commands cflib 0.1.34 sends (takeoff/land 7/8 with yaw, stop 3,
 go_to 12, define_trajectory 6, start_trajectory 13) and the firmware's older and
 velocity variants (1, 2, 4, 5, 9, 10), and hands them to the swarm's high-level
 planner.  Every packet is answered, like the firmware's task does, with its
-first three bytes followed by the errno of the command: ``ENOEXEC`` for an
+first three bytes followed by the result of the command: 1 (the planner's
+refusal) for a takeoff while not idle or a land while landing, ``ENOEXEC`` for an
 unknown command, a trajectory id above 30, a compressed trajectory started with
 a time scale other than 1 or reversed, or trajectory bytes that do not decode.
 Spiral (11) and go_to's linear flag are not simulated (spiral answers
@@ -150,13 +151,23 @@ class HighLevelCommander:
             return crtp.ENOEXEC
         return 0
 
+    def _refused(self, index: int, group_mask: int, applied: bool) -> int:
+        """The planner's 1 for a takeoff (not idle) or land (already landing) it refused."""
+        return 0 if applied or not self._in_group(index, group_mask) else 1
+
+    def _takeoff(self, index, group_mask, height, duration, yaw) -> int:
+        applied = self.swarm.hl_takeoff(index, height, duration, yaw=yaw, group_mask=group_mask)
+        return self._refused(index, group_mask, applied)
+
+    def _land(self, index, group_mask, height, duration, yaw) -> int:
+        applied = self.swarm.hl_land(index, height, duration, yaw=yaw, group_mask=group_mask)
+        return self._refused(index, group_mask, applied)
+
     def _cmd_1(self, index: int, group_mask: int, height: float, duration: float) -> int:
-        self.swarm.hl_takeoff(index, height, duration, yaw=0.0, group_mask=group_mask)
-        return 0
+        return self._takeoff(index, group_mask, height, duration, 0.0)
 
     def _cmd_2(self, index: int, group_mask: int, height: float, duration: float) -> int:
-        self.swarm.hl_land(index, height, duration, yaw=0.0, group_mask=group_mask)
-        return 0
+        return self._land(index, group_mask, height, duration, 0.0)
 
     def _cmd_3(self, index: int, group_mask: int) -> int:
         self.swarm.hl_stop(index, group_mask=group_mask)
@@ -179,14 +190,11 @@ class HighLevelCommander:
         return 0
 
     def _cmd_7(self, index, group_mask, height, yaw, use_current_yaw, duration) -> int:
-        self.swarm.hl_takeoff(index, height, duration, yaw=None if use_current_yaw else yaw,
-                              group_mask=group_mask)
-        return 0
+        return self._takeoff(index, group_mask, height, duration,
+                             None if use_current_yaw else yaw)
 
     def _cmd_8(self, index, group_mask, height, yaw, use_current_yaw, duration) -> int:
-        self.swarm.hl_land(index, height, duration, yaw=None if use_current_yaw else yaw,
-                           group_mask=group_mask)
-        return 0
+        return self._land(index, group_mask, height, duration, None if use_current_yaw else yaw)
 
     def _cmd_9(self, index, group_mask, height, relative, yaw, use_current, velocity) -> int:
         if not self._in_group(index, group_mask):
@@ -194,9 +202,8 @@ class HighLevelCommander:
         z = self._estimate_z(index)
         height = height + z if relative else height
         velocity = velocity if velocity > 0 else self._param(index, "hlCommander.vtoff", 0.5)
-        self.swarm.hl_takeoff(index, height, abs(height - z) / velocity,
-                              yaw=None if use_current else yaw, group_mask=group_mask)
-        return 0
+        return self._takeoff(index, group_mask, height, abs(height - z) / velocity,
+                             None if use_current else yaw)
 
     def _cmd_10(self, index, group_mask, height, relative, yaw, use_current, velocity) -> int:
         if not self._in_group(index, group_mask):
@@ -204,9 +211,8 @@ class HighLevelCommander:
         z = self._estimate_z(index)
         height = z - height if relative else height
         velocity = velocity if velocity > 0 else self._param(index, "hlCommander.vland", 0.5)
-        self.swarm.hl_land(index, height, abs(height - z) / velocity,
-                           yaw=None if use_current else yaw, group_mask=group_mask)
-        return 0
+        return self._land(index, group_mask, height, abs(height - z) / velocity,
+                          None if use_current else yaw)
 
     def _cmd_12(self, index, group_mask, relative, linear, x, y, z, yaw, duration) -> int:
         return self._cmd_4(index, group_mask, relative, x, y, z, yaw, duration)

@@ -20,8 +20,11 @@ Lighthouse traffic are not simulated.
 
 Commanders: the generic stop setpoint (port 7 channel 0 type 0) and an RPYT
 setpoint with zero thrust (what cflib's ``close_link`` sends on port 3) cut the
-motors as in the firmware; notify-setpoint-stop (port 7 channel 1) hands control
-back to the high-level commander.  All other low-level setpoints are ignored.
+motors as in the firmware (``swarm.stop_motors``); a position setpoint (type 7:
+x, y, z m, yaw deg) holds there (``swarm.set_position_setpoint``, yaw in rad);
+notify-setpoint-stop (port 7 channel 1) hands control back to the high-level
+commander.  All other low-level setpoints (attitude, velocity, hover, full
+state, manual) are ignored.
 """
 
 from __future__ import annotations
@@ -58,6 +61,7 @@ LOC_EMERGENCY_STOP, LOC_EMERGENCY_STOP_WATCHDOG, LOC_EXT_POSE = 3, 4, 8
 # commanders
 GENERIC_SETPOINT_CH, META_COMMAND_CH = 0, 1
 TYPE_STOP = 0
+TYPE_POSITION = 7
 META_NOTIFY_SETPOINT_STOP = 0
 
 
@@ -237,11 +241,18 @@ def localization(state: SupervisorState, index: int, channel: int, data: bytes) 
 
 
 def _cut_motors(swarm: object, index: int) -> None:
-    stop = getattr(swarm, "stop_setpoint", None)
+    stop = getattr(swarm, "stop_motors", None)
     if stop is not None:
         stop(index)
     else:
         swarm.hl_stop(index)
+
+
+def _position_setpoint(swarm: object, index: int, data: bytes) -> None:
+    hold = getattr(swarm, "set_position_setpoint", None)
+    if hold is not None and len(data) >= 17:
+        x, y, z, yaw_deg = struct.unpack_from("<4f", data, 1)
+        swarm.set_position_setpoint(index, (x, y, z), float(np.radians(yaw_deg)))
 
 
 def commander(swarm: object, index: int, port: int, channel: int, data: bytes) -> None:
@@ -252,5 +263,7 @@ def commander(swarm: object, index: int, port: int, channel: int, data: bytes) -
         return
     if channel == GENERIC_SETPOINT_CH and data and data[0] == TYPE_STOP:
         _cut_motors(swarm, index)
+    elif channel == GENERIC_SETPOINT_CH and data and data[0] == TYPE_POSITION:
+        _position_setpoint(swarm, index, data)
     elif channel == META_COMMAND_CH and data and data[0] == META_NOTIFY_SETPOINT_STOP:
         swarm.notify_setpoint_stop(index)
