@@ -141,7 +141,7 @@ class RecoveryReport:
     partial_messages: int = 0  # messages saved from a chunk cut short
     messages: int = 0  # messages written in total
     bytes_lost: int = 0  # bytes of the input that could not be used
-    complete: bool = False  # the input had a footer (was not truncated)
+    complete: bool = False  # the input's data section was intact (reached DataEnd/Footer)
 
     def to_json(self) -> dict:
         return dict(self.__dict__)

@@ -1,0 +1,104 @@
+"""Flight summary and report: numbers against values computed from the recorded arrays."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+from click.testing import CliRunner
+from mcap.reader import make_reader
+
+from groundstation.analysis.summary import SATURATION_FRACTION, e_p, normalise, summary
+from groundstation.cli import main
+from groundstation.telemetry.synthetic import synthetic_flight
+
+SKEWS = [0, 40, 90]
+BOOT_MS = 7_000
+
+
+@pytest.fixture(scope="module")
+def recorded(tmp_path_factory):
+    path = tmp_path_factory.mktemp("an") / "flight.mcap"
+    drones = synthetic_flight(str(path), drones=3, duration=8.0, start_skews_ms=SKEWS,
+                              boot_ms=BOOT_MS, seed=3)
+    with open(path, "rb") as f:
+        events = {json.loads(m.data)["type"]: m.log_time
+                  for _s, c, m in make_reader(f).iter_messages(topics=["/events"])}
+    return path, drones, events, summary(str(path))
+
+
+def _window(drone, events):
+    log_ns = drone.time_ms.astype(np.int64) * 1_000_000
+    return (log_ns >= events["start"]) & (log_ns <= events["land"]), log_ns
+
+
+def test_tracking_numbers_match_the_recorded_arrays(recorded):
+    _path, drones, events, doc = recorded
+    e1 = {}
+    for d in drones:
+        row = doc["drones"][d.name]
+        sel, log_ns = _window(d, events)
+        err = np.linalg.norm(d.setpoint[sel] - d.estimate[sel], axis=1)
+        assert row["rmse"] == pytest.approx(np.sqrt(np.mean(err ** 2)), rel=1e-9)
+        assert row["max_error"] == pytest.approx(err.max(), rel=1e-9)
+        t = log_ns[sel] / 1e9
+        e1[d.name] = np.sum((err[1:] + err[:-1]) / 2 * np.diff(t))  # (4.5), p = 1
+        assert row["e1"] == pytest.approx(e1[d.name], rel=1e-9)
+        true_err = np.linalg.norm(d.setpoint[sel] - d.truth[sel], axis=1)
+        assert row["truth_rmse"] == pytest.approx(np.sqrt(np.mean(true_err ** 2)), rel=1e-9)
+        est_err = np.linalg.norm(d.estimate - d.truth, axis=1)
+        assert row["estimate_rmse"] == pytest.approx(np.sqrt(np.mean(est_err ** 2)), rel=1e-9)
+    best = min(e1.values())
+    for d in drones:  # (4.6): relative to the best drone
+        assert doc["drones"][d.name]["e1_relative"] == pytest.approx(e1[d.name] / best)
+    assert min(r["e1_relative"] for r in doc["drones"].values()) == 1.0
+
+
+def test_start_skew_recovers_the_injected_delays(recorded):
+    _path, drones, _events, doc = recorded
+    for d, skew in zip(drones, SKEWS, strict=True):
+        row = doc["drones"][d.name]
+        assert row["start_source"] == "plan-fit"
+        assert row["start_skew"] == pytest.approx(skew / 1000, abs=0.004)
+    assert doc["swarm"]["max_start_skew"] == pytest.approx(max(SKEWS) / 1000, abs=0.004)
+
+
+def test_battery_estimator_motor_and_link_numbers(recorded):
+    _path, drones, events, doc = recorded
+    for d in drones:
+        row = doc["drones"][d.name]
+        idx = d.battery_index
+        vbat = d.vbat[idx]
+        assert row["battery_min"] == pytest.approx(vbat.min())
+        log_ns = d.time_ms[idx].astype(np.int64) * 1_000_000
+        before = log_ns <= max(events["start"], log_ns[0] + 1_000_000_000)
+        assert row["battery_sag"] == pytest.approx(np.median(vbat[before]) - vbat.min())
+        assert row["variance_peak"] == pytest.approx(d.variance[idx].max())
+        sel = (log_ns >= events["start"]) & (log_ns <= events["land"])
+        sat = np.any(d.motors[idx][sel] >= SATURATION_FRACTION * 65535, axis=1)
+        assert row["motor_saturation"] == pytest.approx(sat.mean())
+        last = idx[-1]
+        assert row["log_received"] == last + 1 and row["log_dropped"] == last // 100
+    assert doc["drones"]["cf3"]["motor_saturation"] > 0  # the injected saturation burst
+
+
+def test_e_p_integral_and_normalisation():
+    t = np.linspace(0.0, 1.0, 2001)
+    assert e_p(t, t, p=1) == pytest.approx(0.5, rel=1e-6)  # ∫ t dt
+    assert e_p(t, t, p=2) == pytest.approx(2 / 3, rel=1e-3)  # ∫ t^(1/2) dt
+    assert normalise({"a": 2.0, "b": 4.0, "c": None}) == {"a": 1.0, "b": 2.0, "c": None}
+
+
+def test_cli_summary_json_and_plot(recorded, tmp_path):
+    path, _drones, _events, doc = recorded
+    runner = CliRunner()
+    result = runner.invoke(main, ["log", "summary", str(path), "--json"])
+    assert result.exit_code == 0, result.output
+    assert json.loads(result.stdout) == json.loads(json.dumps(doc))
+    png = tmp_path / "report.png"
+    result = runner.invoke(main, ["log", "plot", str(path), "-o", str(png)])
+    assert result.exit_code == 0, result.output
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and png.stat().st_size > 50_000
+    missing = runner.invoke(main, ["log", "summary", str(tmp_path / "nope.mcap")])
+    assert missing.exit_code == 2
