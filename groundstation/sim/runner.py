@@ -35,6 +35,7 @@ Sink = Callable[[int, int, bytes], None]
 """Receives (drone index, header, payload) that arrived at the ground side; must not block."""
 
 _MAX_LAG = 0.25  # wall s behind schedule before the clock rebases instead of catching up
+_YIELD_EVERY = 0.002  # wall s between yields when running flat out
 _MAX_PUMP_ROUNDS = 64  # bound on reply-of-reply rounds per pump (zero-latency ping-pong)
 
 
@@ -68,6 +69,7 @@ class SimRunner:
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self._rebase = True
+        self._wall0 = self._sim0 = 0.0
         self._last_error_log = -math.inf
 
     # ---- lifecycle ---------------------------------------------------------------------
@@ -227,7 +229,7 @@ class SimRunner:
         self._pump(now)
 
     def _run(self) -> None:
-        wall0 = sim0 = 0.0
+        last_yield = time.perf_counter()
         while not self._stop.is_set():
             with self.lock:
                 try:
@@ -236,18 +238,27 @@ class SimRunner:
                     self._log_error("simulator step failed")
                 now = self.time
                 self.lock.notify_all()
-            if math.isinf(self._speed):
-                time.sleep(0)  # let transports take the lock
-                continue
-            wall = time.perf_counter()
-            if self._rebase:
-                wall0, sim0, self._rebase = wall, now, False
-                continue
-            ahead = wall0 + (now - sim0) / self._speed - wall
-            if ahead > 0:
-                self._stop.wait(ahead)
-            elif ahead < -_MAX_LAG:
-                self._rebase = True  # cannot keep up: run flat out, do not burst
+            if self._pace(now):
+                last_yield = time.perf_counter()
+            elif time.perf_counter() - last_yield > _YIELD_EVERY:
+                time.sleep(0)  # flat out: still let the transports take the lock
+                last_yield = time.perf_counter()
+
+    def _pace(self, now: float) -> bool:
+        """Sleep until wall time catches up with simulated time ``now``; True if it slept."""
+        if math.isinf(self._speed):
+            return False
+        wall = time.perf_counter()
+        if self._rebase:
+            self._wall0, self._sim0, self._rebase = wall, now, False
+            return False
+        ahead = self._wall0 + (now - self._sim0) / self._speed - wall
+        if ahead > 0:
+            self._stop.wait(ahead)
+            return True
+        if ahead < -_MAX_LAG:
+            self._rebase = True  # cannot keep up: run flat out, do not burst
+        return False
 
     def _log_error(self, what: str) -> None:
         self.errors += 1
