@@ -276,6 +276,22 @@ def test_sim_broadcast_reaches_every_drone_in_one_slot(fake_sim):
     assert fake_sim.radio.stats[UP].attempts == 1
 
 
+def test_drones_per_radio_splits_slots_and_broadcasts():
+    swarm = FakeSwarm(5)
+    firmware = FakeFirmware(swarm)
+    with inprocess.start_with(swarm, firmware, drones_per_radio=2) as sim:
+        assert len(sim.radios) == 3
+        assert sim.hub.channel_of(3) is sim.radios[1].channel
+        driver = cflib.crtp.get_link_driver("sim://broadcast/1")
+        driver.send_packet(CRTPPacket(0x8C, b"\x03\x00"))
+        driver.close()
+        assert sorted(r[0] for r in firmware.received) == [2, 3]
+        assert sim.radios[1].stats[UP].broadcasts == 1 and sim.radios[0].stats[UP].offered == 0
+        with pytest.raises(SimLinkError, match="no radio 3"):
+            SimDriver().connect("sim://broadcast/3", None, None)
+        assert sim.radios[2].broadcast(0x8C, b"\x03\x00") == 1  # drone 4 alone on radio 2
+
+
 # ---- UDP ---------------------------------------------------------------------------------
 @pytest.fixture
 def udp_sim():

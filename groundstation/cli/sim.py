@@ -55,7 +55,9 @@ def command() -> None:
 @click.option("--host", default="127.0.0.1", show_default=True,
               help="Address to bind; 0.0.0.0 exposes the drones to the network.")
 @click.option("--loss", type=click.FloatRange(0.0, 1.0), default=0.0, show_default=True,
-              help="Probability that a packet is lost, each way (UDP has no retransmission).")
+              help="Probability that a packet is lost, each way. cflib's UDP driver never "
+                   "resends, so a lost TOC packet stalls its connection: keep this small, "
+                   "lossy-link tests belong on sim:// (which retransmits like the radio).")
 @click.option("--latency", type=click.FloatRange(min=0.0), default=0.0, show_default=True,
               help="One-way delay (ms).")
 @click.option("--jitter", type=click.FloatRange(min=0.0), default=None,
