@@ -6,6 +6,8 @@ import math
 
 import numpy as np
 import pytest
+from hypothesis import given
+from hypothesis import strategies as st
 
 from groundstation.sim.radio import DOWN, UP, ChannelConfig, RadioChannel
 
@@ -165,3 +167,39 @@ def test_link_quality_follows_retries():
 def test_invalid_config_is_refused(kwargs):
     with pytest.raises(ValueError):
         ChannelConfig(**kwargs)
+
+
+@given(
+    loss=st.floats(0.0, 1.0),
+    retries=st.integers(0, 5),
+    latency=st.floats(0.0, 50.0),
+    bandwidth=st.sampled_from([50.0, 500.0, math.inf]),
+    queue_limit=st.integers(1, 40),
+    ops=st.lists(
+        st.tuples(st.sampled_from(["up", "down", "bcast", "pop"]), st.floats(0.0, 0.05)),
+        max_size=120,
+    ),
+)
+def test_every_packet_is_accounted_for_and_never_arrives_early(
+    loss, retries, latency, bandwidth, queue_limit, ops
+):
+    config = ChannelConfig(loss=loss, retries=retries, latency_ms=latency, bandwidth=bandwidth,
+                           queue_limit=queue_limit)
+    channel = RadioChannel(config, seed=0)
+    now = 0.0
+    for op, dt in ops:
+        now += dt
+        if op == "pop":
+            for d in channel.pop_due(now):
+                assert d.sent <= d.due <= now
+                assert 1 <= d.attempts <= retries + 1
+        elif op == "bcast":
+            for d in channel.broadcast(now, range(3), 0x80, b""):
+                assert d.due >= now
+        else:
+            d = channel.send(now, op, 0, 0x10, b"x")
+            assert d is None or d.due >= now
+        assert channel.backlog(now, UP) <= queue_limit + retries + 1
+    stats = channel.stats.values()
+    settled = sum(s.delivered + s.lost + s.overflow for s in stats)
+    assert sum(s.offered for s in stats) == settled + channel.in_flight()
