@@ -51,6 +51,7 @@ class LogAttachment:
         self.configs: list = []
         self.link_period_ms = int(link_period_s * 1000)
         self.state: dict[str, float] = {}
+        self.latest: dict[str, dict[str, float]] = {}  # topic -> latest decoded values
         self.quality: float | None = None
         self._clock = DroneClock()
         self._counters = {b.name: _BlockCounter(b.period_ms) for b in plan.blocks}
@@ -80,6 +81,8 @@ class LogAttachment:
         counter.packet(timestamp)
         decoded = logplan.decode(self._variables[name], data)
         rec = self.recorder
+        for topic, values in decoded.items():
+            self.latest.setdefault(topic, {}).update(values)
         if "state" in decoded:
             self.state.update(decoded["state"])
             if name in self._pose_blocks and rec is not None:
@@ -139,6 +142,18 @@ class LogAttachment:
     def drone_time(self) -> float | None:
         """Latest drone time seen, s (unwrapped), or None before the first packet."""
         return None if self._time_ms is None else self._time_ms / 1000.0
+
+    def snapshot(self) -> dict[str, float]:
+        """Latest state, battery and link values merged, with ``t`` the drone time (s)."""
+        out: dict[str, float] = {}
+        for topic in ("link", "battery", "estimator", "motors"):
+            out.update(self.latest.get(topic, {}))
+        out.update(self.state)
+        if self.quality is not None:
+            out["quality"] = self.quality
+        if self._time_ms is not None:
+            out["t"] = self._time_ms / 1000.0
+        return out
 
     def wait_until(self, drone_time_s: float, timeout: float) -> bool:
         """Block until the drone's log time reaches ``drone_time_s``; False on timeout (wall s)."""

@@ -237,6 +237,20 @@ def plan_logging(
     return LogPlan(blocks, needs, tuple(missing), drones_per_radio, budget, scale, rates)
 
 
+def drones_per_radio(uris: Sequence[str]) -> dict[str, int]:
+    """How many drones share each drone's radio: ``radio://N/...`` URIs share dongle N; other
+    links (``udp://``, ``sim://``) count as one radio per drone."""
+    def key(uri: str) -> str:
+        if uri.startswith("radio://"):
+            return "radio://" + uri[len("radio://"):].split("/", 1)[0]
+        return uri
+
+    counts: dict[str, int] = {}
+    for uri in uris:
+        counts[key(uri)] = counts.get(key(uri), 0) + 1
+    return {uri: counts[key(uri)] for uri in uris}
+
+
 # ---------------------------------------------------------------- cflib adapter
 
 def toc_types(toc) -> dict[str, str]:
