@@ -1,0 +1,349 @@
+"""On-board controllers of the simulated Crazyflies, vectorised over the swarm.
+
+`GeometricController` is the SE(3) tracking controller of thesis 5.3
+((5.13)-(5.21)) with the gains and structure of the firmware's Mellinger
+controller (``ctrlMel.*``); `CascadedPID` is the firmware's default cascade
+(``posCtlPid``/``velCtlPid`` -> ``pid_attitude`` -> ``pid_rate``) in a compact
+form.  Both run their position part at the planner rate (100 Hz) and their
+attitude part at 500 Hz, and hand (thrust N, torque N m) to `mix`, which applies
+the saturations of thesis 5.1 ((5.2), (5.3)) and inverts the × mixer (2.11).
+
+Unit conversion of the firmware gains
+-------------------------------------
+The firmware controller outputs a collective thrust in PWM units
+(``massThrust`` PWM per newton) and roll/pitch/yaw commands that the legacy
+power distribution adds to the motors as ``±roll/2, ±pitch/2, ±yaw``.  With the
+simulated motors' map of ``PWM_PER_NEWTON`` = 132000 PWM per newton of
+collective thrust (the firmware default, so per motor f = pwm / (4 * 132000)):
+
+- roll/pitch: tau = 4 * (l / sqrt 2) * (cmd / 2) / (4 * 132000) N m, i.e.
+  ``ROLL_PITCH_TORQUE_PER_UNIT`` = (l / sqrt 2) / (2 * 132000) ~ 1.23e-7 N m;
+- yaw: tau = 4 * (b / k) * cmd / (4 * 132000), ``YAW_TORQUE_PER_UNIT`` =
+  (b / k) / 132000 N m;
+- the firmware's attitude error is vee(R_d^T R - R^T R_d), twice the thesis's
+  e_R of (5.16); it is used as the firmware defines it, so kR_xy = 70000 means
+  tau = 70000 * 1.23e-7 * 2 theta N m for a small angle theta.
+
+Position gains are already SI (N/m, N s/m) in the firmware.  A changed
+``ctrlMel.massThrust`` scales the thrust actually produced
+(massThrust / PWM_PER_NEWTON), as a mis-set value would on the real vehicle.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from firmware_params.model import CRAZYFLIE_2, VehicleModel
+
+PWM_PER_NEWTON = 132000.0
+PWM_MAX = 65535.0
+DEG = math.pi / 180.0
+
+
+def torque_units(model: VehicleModel = CRAZYFLIE_2) -> np.ndarray:
+    """N m per firmware roll, pitch, yaw command unit (see module docstring)."""
+    arm = model.arm_length / math.sqrt(2.0)
+    rp = arm / (2.0 * PWM_PER_NEWTON)
+    yaw = (model.drag_torque_coefficient / model.thrust_coefficient) / PWM_PER_NEWTON
+    return np.array([rp, rp, yaw])
+
+
+def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Row-wise a x b for (n, 3) arrays (cheaper than np.cross on small arrays)."""
+    return a[:, _I1] * b[:, _I2] - a[:, _I2] * b[:, _I1]
+
+
+_I1 = [1, 2, 0]
+_I2 = [2, 0, 1]
+
+
+def _normalize(v: np.ndarray) -> np.ndarray:
+    norm = np.sqrt(np.einsum("ij,ij->i", v, v))
+    return v / np.maximum(norm, 1e-9)[:, None]
+
+
+class Mixer:
+    """Thrust/torque -> rotor speed commands with the saturations of thesis 5.1.
+
+    (5.2): T in [T_min, T_max], T_max = (1 - eps) 4 k Omega_max^2; (5.3): when
+    the body z axis points down, T_max shrinks smoothly to T^- (here the hover
+    thrust) as sin^(2n) of the tilt, n = 1.  Rotor saturation keeps the torques:
+    rotors above Omega_max^2 lower all four (less thrust), then each is clipped
+    to [Omega_min^2, Omega_max^2] (S_Omega).
+    """
+
+    def __init__(self, model: VehicleModel = CRAZYFLIE_2, epsilon: float = 0.05):
+        self.inverse_t = model.inverse_mixer().T.copy()
+        self.t_plus = (1.0 - epsilon) * model.max_thrust
+        self.t_minus = model.hover_thrust
+        self.omega_sq_max = model.rotor_speed_max**2
+        self.omega_sq_min = model.rotor_speed_min**2
+
+    def __call__(self, thrust: np.ndarray, torque: np.ndarray, z_up: np.ndarray) -> np.ndarray:
+        """Rotor speeds (n, 4) rad/s for thrust (n,) N, torque (n, 3) N m, z_B . z_G (n,)."""
+        if z_up.min() < 0.0:
+            sin_sq = 1.0 - z_up * z_up
+            t_max = np.where(z_up >= 0.0, self.t_plus,
+                             self.t_minus + (self.t_plus - self.t_minus) * sin_sq)
+        else:
+            t_max = self.t_plus
+        n = thrust.shape[0]
+        wrench = np.empty((n, 4))
+        np.minimum(thrust, t_max, out=wrench[:, 0])
+        np.maximum(wrench[:, 0], 0.0, out=wrench[:, 0])
+        wrench[:, 1:] = torque
+        omega_sq = np.dot(wrench, self.inverse_t)
+        excess = omega_sq.max(axis=1)
+        if excess.max() > self.omega_sq_max:
+            excess -= self.omega_sq_max
+            np.maximum(excess, 0.0, out=excess)
+            omega_sq -= excess[:, None]
+        np.minimum(omega_sq, self.omega_sq_max, out=omega_sq)
+        np.maximum(omega_sq, self.omega_sq_min, out=omega_sq)
+        return np.sqrt(omega_sq, out=omega_sq)
+
+
+class GeometricController:
+    """SE(3) geometric tracking (5.14)-(5.21), firmware Mellinger gains and integrals.
+
+    Position part (`update_position`, 100 Hz): force F = m (a_r + g z_G) +
+    kp e + kd e' + ki int e (5.13)-(5.14), desired axes z_d = F/|F|, x_d, y_d
+    from the yaw reference, and the feed-forward body rates of the flat
+    outputs (thesis 3.2; Mellinger and Kumar 2011):
+    h = m (j - (z_d . j) z_d) / |F|, omega_r = (-h . y_d, h . x_d, yaw' z_G . z_d).
+    Attitude part (`update_attitude`, 500 Hz): T = F . z_B (5.14), e_R and
+    e_omega = R^T R_d omega_r - omega ((5.16), (5.19)), torque (5.20) plus the
+    firmware's attitude integral and rate-derivative terms.  No feed-forward
+    torque tau_r of (5.21) (the firmware has none either).
+    """
+
+    def __init__(self, count: int, params: dict[str, np.ndarray],
+                 model: VehicleModel = CRAZYFLIE_2):
+        self.count = count
+        self.params = params
+        self.model = model
+        self.units = torque_units(model)
+        self.i_error = np.zeros((count, 3))
+        self.i_error_m = np.zeros((count, 3))
+        self.prev_rate_error = np.zeros((count, 2))
+        self._fresh = np.ones(count, dtype=bool)
+        self.force = np.zeros((count, 3))
+        self.force[:, 2] = model.hover_thrust
+        self.desired_rotation = np.tile(np.eye(3), (count, 1, 1))
+        self._rd_t = self.desired_rotation.copy()
+        self._m = np.zeros((count, 3, 3))
+        self._e_r = np.zeros((count, 3))
+        self.omega_ref = np.zeros((count, 3))
+        self._has_feed_forward = False
+        self.thrust_n = np.zeros(count)
+        self.torque = np.zeros((count, 3))
+        self.load_gains()
+
+    def load_gains(self) -> None:
+        """(Re)read the ``ctrlMel.*`` parameter arrays into per-drone gain arrays."""
+        p = self.params
+
+        def xyz(a: str, b: str) -> np.ndarray:
+            return np.stack([p[f"ctrlMel.{a}"], p[f"ctrlMel.{a}"], p[f"ctrlMel.{b}"]], axis=1)
+
+        self.kp = xyz("kp_xy", "kp_z")
+        self.kd = xyz("kd_xy", "kd_z")
+        self.ki = xyz("ki_xy", "ki_z")
+        self.i_range = xyz("i_range_xy", "i_range_z")
+        self.kR = xyz("kR_xy", "kR_z") * self.units
+        self.kw = xyz("kw_xy", "kw_z") * self.units
+        self.ki_m = xyz("ki_m_xy", "ki_m_z") * self.units
+        self.i_range_m = xyz("i_range_m_xy", "i_range_m_z")
+        self.kd_omega = p["ctrlMel.kd_omega_rp"][:, None] * self.units[:2]
+        self.mass = p["ctrlMel.mass"][:, None].copy()
+        self.thrust_gain = p["ctrlMel.massThrust"] / PWM_PER_NEWTON
+
+    def reset(self, mask: np.ndarray | None = None) -> None:
+        """Clear integrators (all drones or where mask)."""
+        sel = slice(None) if mask is None else mask
+        self.i_error[sel] = 0.0
+        self.i_error_m[sel] = 0.0
+        self._fresh[sel] = True
+
+    def update_position(self, setpoint: np.ndarray, position: np.ndarray,
+                        velocity: np.ndarray, dt: float) -> None:
+        """setpoint (n, 4, 4): [pos, vel, acc, jerk] x [x, y, z, yaw]."""
+        e = setpoint[:, 0, :3] - position
+        ev = setpoint[:, 1, :3] - velocity
+        self.i_error += e * dt
+        np.clip(self.i_error, -self.i_range, self.i_range, out=self.i_error)
+        acc = setpoint[:, 2, :3].copy()
+        acc[:, 2] += self.model.gravity
+        force = self.mass * acc + self.kp * e + self.kd * ev + self.ki * self.i_error
+        self.force = force
+        norm = np.sqrt(np.einsum("ij,ij->i", force, force))
+        z_d = force / np.maximum(norm, 1e-9)[:, None]
+        yaw = setpoint[:, 0, 3]
+        x_c = np.zeros((self.count, 3))
+        x_c[:, 0] = np.cos(yaw)
+        x_c[:, 1] = np.sin(yaw)
+        y_d = _normalize(_cross(z_d, x_c))
+        x_d = _cross(y_d, z_d)
+        rd = self.desired_rotation
+        rd[:, :, 0] = x_d
+        rd[:, :, 1] = y_d
+        rd[:, :, 2] = z_d
+        jerk = setpoint[:, 3, :3]
+        h = (jerk - np.einsum("ij,ij->i", z_d, jerk)[:, None] * z_d) * (
+            self.mass / np.maximum(norm, 1e-6)[:, None])
+        om = self.omega_ref
+        om[:, 0] = -np.einsum("ij,ij->i", h, y_d)
+        om[:, 1] = np.einsum("ij,ij->i", h, x_d)
+        om[:, 2] = setpoint[:, 1, 3] * z_d[:, 2]
+        self._has_feed_forward = bool(om.any())
+        self._rd_t = rd.transpose(0, 2, 1).copy()
+
+    def update_attitude(self, rotation: np.ndarray, gyro: np.ndarray, dt: float
+                        ) -> tuple[np.ndarray, np.ndarray]:
+        """Thrust (n,) N and torque (n, 3) N m from attitude R_BG and body rates (rad/s)."""
+        thrust_n = np.einsum("ij,ij->i", self.force, rotation[:, :, 2])  # (5.14)
+        m = np.matmul(self._rd_t, rotation, out=self._m)  # R_d^T R
+        e_r = self._e_r  # vee(R_d^T R - R^T R_d) = -2 e_R of (5.16)
+        np.subtract(m[:, 2, 1], m[:, 1, 2], out=e_r[:, 0])
+        np.subtract(m[:, 0, 2], m[:, 2, 0], out=e_r[:, 1])
+        np.subtract(m[:, 1, 0], m[:, 0, 1], out=e_r[:, 2])
+        if self._has_feed_forward:  # e_omega = R^T R_d omega_r - omega (5.19)
+            e_w = np.einsum("nji,nj->ni", m, self.omega_ref)
+            e_w -= gyro
+        else:
+            e_w = -gyro
+        i_m = self.i_error_m
+        i_m -= e_r * dt
+        np.minimum(i_m, self.i_range_m, out=i_m)
+        np.maximum(i_m, -self.i_range_m, out=i_m)
+        torque = self.kw * e_w
+        torque -= self.kR * e_r
+        torque += self.ki_m * i_m
+        if self._fresh.any():
+            self.prev_rate_error[self._fresh] = e_w[self._fresh, :2]
+            self._fresh[:] = False
+        d_err = e_w[:, :2] - self.prev_rate_error
+        d_err *= self.kd_omega / dt
+        torque[:, :2] += d_err
+        self.prev_rate_error = e_w[:, :2]
+        if thrust_n.min() <= 0.0:
+            off = thrust_n <= 0.0
+            torque[off] = 0.0
+            self.reset(off)
+        self.thrust_n = thrust_n
+        self.torque = torque
+        return thrust_n * self.thrust_gain, torque
+
+    @property
+    def cmd_thrust(self) -> np.ndarray:
+        """ctrlMel.cmd_thrust: collective thrust command, PWM units."""
+        return self.thrust_n * self.params["ctrlMel.massThrust"]
+
+    @property
+    def cmd_torque(self) -> np.ndarray:
+        """Roll, pitch, yaw commands in firmware units (right-handed signs)."""
+        return self.torque / self.units
+
+
+class CascadedPID:
+    """Firmware-style cascaded PID (``stabilizer.controller`` = 1), compact form.
+
+    100 Hz: position P (``posCtlPid.*Kp``) -> velocity setpoint (+ feed-forward,
+    limited to 1.1 ``*VelMax``) -> velocity PI (``velCtlPid``) giving roll/pitch
+    angles in degrees (limited to ``rLimit``/``pLimit``) in the yaw frame and a
+    thrust of ``thrustBase`` + 1000 * (vz PI) PWM.  500 Hz: attitude PI
+    (``pid_attitude``, deg -> deg/s) and rate PID (``pid_rate``, deg/s -> the
+    firmware's roll/pitch/yaw command units, converted by `torque_units`).
+    Angles are right-handed (the firmware's inverted pitch is an output detail).
+    """
+
+    def __init__(self, count: int, params: dict[str, np.ndarray],
+                 model: VehicleModel = CRAZYFLIE_2):
+        self.count = count
+        self.params = params
+        self.model = model
+        self.units = torque_units(model)
+        self.i_vel = np.zeros((count, 3))
+        self.i_pos = np.zeros((count, 3))
+        self.i_att = np.zeros((count, 3))
+        self.i_rate = np.zeros((count, 3))
+        self.prev_rate_error = np.full((count, 3), np.nan)
+        self.angle_ref = np.zeros((count, 3))  # rad, roll/pitch/yaw
+        self.thrust_pwm = np.zeros(count)
+        self.cmd_thrust = np.zeros(count)
+        self.cmd_torque = np.zeros((count, 3))
+        self.load_gains()
+
+    def load_gains(self) -> None:
+        p = self.params
+
+        def axes(group: str, fmt: str, names=("x", "y", "z")) -> np.ndarray:
+            return np.stack([p[f"{group}.{fmt.format(a)}"] for a in names], axis=1)
+
+        self.kp_pos = axes("posCtlPid", "{}Kp")
+        self.ki_pos = axes("posCtlPid", "{}Ki")
+        self.vel_max = 1.1 * axes("posCtlPid", "{}VelMax")
+        self.kp_vel = axes("velCtlPid", "v{}Kp")
+        self.ki_vel = axes("velCtlPid", "v{}Ki")
+        rpy = ("roll", "pitch", "yaw")
+        self.kp_att = axes("pid_attitude", "{}_kp", rpy)
+        self.ki_att = axes("pid_attitude", "{}_ki", rpy)
+        self.kp_rate = axes("pid_rate", "{}_kp", rpy)
+        self.ki_rate = axes("pid_rate", "{}_ki", rpy)
+        self.kd_rate = axes("pid_rate", "{}_kd", rpy)
+        self.tilt_limit = np.stack([p["posCtlPid.rLimit"], p["posCtlPid.pLimit"]], axis=1) * DEG
+        self.thrust_base = p["posCtlPid.thrustBase"].copy()
+        self.thrust_min = p["posCtlPid.thrustMin"].copy()
+
+    def reset(self, mask: np.ndarray | None = None) -> None:
+        sel = slice(None) if mask is None else mask
+        for a in (self.i_vel, self.i_pos, self.i_att, self.i_rate):
+            a[sel] = 0.0
+        self.prev_rate_error[sel] = np.nan
+
+    def update_position(self, setpoint: np.ndarray, position: np.ndarray,
+                        velocity: np.ndarray, dt: float) -> None:
+        e = setpoint[:, 0, :3] - position
+        self.i_pos += e * dt
+        v_ref = setpoint[:, 1, :3] + self.kp_pos * e + self.ki_pos * self.i_pos
+        np.clip(v_ref, -self.vel_max, self.vel_max, out=v_ref)
+        ev = v_ref - velocity
+        self.i_vel += ev * dt
+        np.clip(self.i_vel, -5.0, 5.0, out=self.i_vel)
+        u = self.kp_vel * ev + self.ki_vel * self.i_vel  # deg (xy), thrust/1000 (z)
+        yaw = setpoint[:, 0, 3]
+        c, s = np.cos(yaw), np.sin(yaw)
+        ref = self.angle_ref
+        ref[:, 1] = np.clip((c * u[:, 0] + s * u[:, 1]) * DEG, -self.tilt_limit[:, 1],
+                            self.tilt_limit[:, 1])  # pitch forward -> +x_body
+        ref[:, 0] = np.clip((s * u[:, 0] - c * u[:, 1]) * DEG, -self.tilt_limit[:, 0],
+                            self.tilt_limit[:, 0])  # roll right -> -y_body
+        ref[:, 2] = yaw
+        self.thrust_pwm = np.clip(self.thrust_base + 1000.0 * u[:, 2], self.thrust_min, PWM_MAX)
+
+    def update_attitude(self, rotation: np.ndarray, gyro: np.ndarray, dt: float
+                        ) -> tuple[np.ndarray, np.ndarray]:
+        r = rotation
+        angles = np.stack([np.arctan2(r[:, 2, 1], r[:, 2, 2]),
+                           -np.arcsin(np.clip(r[:, 2, 0], -1.0, 1.0)),
+                           np.arctan2(r[:, 1, 0], r[:, 0, 0])], axis=1)
+        err = self.angle_ref - angles
+        err[:, 2] = (err[:, 2] + math.pi) % (2 * math.pi) - math.pi
+        err /= DEG
+        self.i_att += err * dt
+        np.clip(self.i_att, -20.0, 20.0, out=self.i_att)
+        rate_ref = self.kp_att * err + self.ki_att * self.i_att  # deg/s
+        rate_err = rate_ref - gyro / DEG
+        self.i_rate += rate_err * dt
+        np.clip(self.i_rate, -33.3, 33.3, out=self.i_rate)
+        d_err = (rate_err - self.prev_rate_error) / dt
+        d_err[np.isnan(d_err)] = 0.0
+        self.prev_rate_error = rate_err
+        cmd = self.kp_rate * rate_err + self.ki_rate * self.i_rate + self.kd_rate * d_err
+        np.clip(cmd, -32000.0, 32000.0, out=cmd)
+        self.cmd_thrust = self.thrust_pwm
+        self.cmd_torque = cmd
+        thrust_n = self.thrust_pwm / PWM_PER_NEWTON
+        return thrust_n, cmd * self.units

@@ -1,0 +1,153 @@
+"""State estimation of the simulated Crazyflies (thesis 6.2), vectorised over the swarm.
+
+Per drone and axis a two-state [position, velocity] Kalman filter: prediction
+with the simulated accelerometer rotated to the world frame (double integrator
+(6.21), process noise from ``kalman.pNAcc_xy``/``pNAcc_z``), correction with
+position measurements one scalar at a time in Joseph form with enforced
+symmetry and bounded covariance (Algorithm 2).  Measurements come from
+``external_position`` (noise ``locSrv.extPosStdDev``) or, when none arrived in
+the last `EXTPOS_TIMEOUT` s, from a built-in motion-capture source (truth plus
+`MOCAP_NOISE` m white noise) at the estimator rate.
+
+Attitude is not filtered: the estimate is the true attitude perturbed by a
+small random rotation (`ATTITUDE_NOISE` rad per axis, redrawn at 100 Hz), and
+its variances ``kalman.varD0..2`` are reported as that noise's variance (they
+start at the firmware's initial 0.01^2 after a reset and relax to it).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from groundstation.sim.dynamics import quat_to_rotation
+
+EXTPOS_TIMEOUT = 0.1  # s
+MOCAP_NOISE = 1e-3  # m
+ATTITUDE_NOISE = 1e-3  # rad
+ACC_NOISE = 0.05  # m/s^2 white, per sample
+ACC_BIAS = 0.02  # m/s^2, per-drone constant bias (std)
+GYRO_NOISE = 0.005  # rad/s white
+MAX_COVARIANCE = 100.0
+MIN_COVARIANCE = 1e-6
+INITIAL_STD_XY = 100.0  # m (kalman_core defaults)
+INITIAL_STD_Z = 1.0
+INITIAL_STD_VEL = 0.01
+INITIAL_STD_ATT = 0.01
+
+
+class SimulatedIMU:
+    """Accelerometer (specific force, body frame, with bias and noise) and gyro."""
+
+    def __init__(self, count: int, gravity: float, rng: np.random.Generator):
+        self.rng = rng
+        self.count = count
+        self.gravity = gravity
+        self.acc_bias = rng.normal(0.0, ACC_BIAS, (count, 3))
+        self.acc = np.zeros((count, 3))  # m/s^2 body
+        self.acc[:, 2] = gravity
+        self.gyro = np.zeros((count, 3))  # rad/s body
+
+    def sample_acc(self, rotation: np.ndarray, world_acc: np.ndarray) -> np.ndarray:
+        """f_B = R^T (a + g z_G) + bias + noise, m/s^2."""
+        f = world_acc.copy()
+        f[:, 2] += self.gravity
+        self.acc = (np.einsum("nji,nj->ni", rotation, f) + self.acc_bias
+                    + self.rng.normal(0.0, ACC_NOISE, (self.count, 3)))
+        return self.acc
+
+    def sample_gyro(self, body_rates: np.ndarray, noise: np.ndarray) -> np.ndarray:
+        np.add(body_rates, noise, out=self.gyro)
+        return self.gyro
+
+
+class PositionEstimator:
+    """Per-axis [p, v] Kalman filters for `count` drones (Algorithm 2, Joseph form)."""
+
+    def __init__(self, count: int, positions: np.ndarray, gravity: float,
+                 rng: np.random.Generator):
+        self.count = count
+        self.gravity = gravity
+        self.rng = rng
+        self.position = np.array(positions, dtype=float).reshape(count, 3)
+        self.velocity = np.zeros((count, 3))
+        self.acceleration = np.zeros((count, 3))  # world, without gravity, m/s^2
+        self.p00 = np.zeros((count, 3))
+        self.p01 = np.zeros((count, 3))
+        self.p11 = np.zeros((count, 3))
+        self.att_var = np.zeros((count, 3))
+        self.attitude_offset = np.tile(np.eye(3), (count, 1, 1))
+        self.attitude_offset_quat = np.tile([1.0, 0.0, 0.0, 0.0], (count, 1))
+        self.ext_position = np.zeros((count, 3))
+        self.ext_time = np.full(count, -np.inf)
+        self.ext_fresh = np.zeros(count, dtype=bool)
+        self.reset(np.ones(count, dtype=bool), self.position)
+
+    def reset(self, mask: np.ndarray, positions: np.ndarray) -> None:
+        """kalman.resetEstimation: state to ``positions`` with the initial variances."""
+        self.position[mask] = positions[mask] if positions.shape[0] == self.count else positions
+        self.velocity[mask] = 0.0
+        self.p00[mask] = np.array([INITIAL_STD_XY, INITIAL_STD_XY, INITIAL_STD_Z]) ** 2
+        self.p01[mask] = 0.0
+        self.p11[mask] = INITIAL_STD_VEL**2
+        self.att_var[mask] = INITIAL_STD_ATT**2
+
+    def external_position(self, index: int, position: np.ndarray, time: float) -> None:
+        self.ext_position[index] = position
+        self.ext_time[index] = time
+        self.ext_fresh[index] = True
+
+    def attitude_rotation(self, true_rotation: np.ndarray) -> np.ndarray:
+        """Estimated R_BG: the truth times the current small error rotation."""
+        return np.matmul(true_rotation, self.attitude_offset)
+
+    def update(self, time: float, dt: float, true_position: np.ndarray,
+               rotation_est: np.ndarray, acc_body: np.ndarray, proc_noise: np.ndarray,
+               ext_std: np.ndarray) -> None:
+        """One predict + correct cycle at the estimator rate (s, s, world m, ...)."""
+        # prediction: x+ = A x + B u (6.21), P+ = A P A^T + Q
+        acc = np.einsum("nij,nj->ni", rotation_est, acc_body)
+        acc[:, 2] -= self.gravity
+        self.acceleration = acc
+        self.position += self.velocity * dt + 0.5 * dt * dt * acc
+        self.velocity += acc * dt
+        q = proc_noise * proc_noise  # (n, 3) acceleration noise variance
+        self.p00 += dt * (2.0 * self.p01 + dt * self.p11) + q * (0.25 * dt**4)
+        self.p01 += dt * self.p11 + q * (0.5 * dt**3)
+        self.p11 += q * (dt * dt)
+        # correction with one position measurement per axis (scalar updates)
+        use_ext = (time - self.ext_time) < EXTPOS_TIMEOUT
+        mocap = true_position + self.rng.normal(0.0, MOCAP_NOISE, (self.count, 3))
+        z = np.where((use_ext & self.ext_fresh)[:, None], self.ext_position, mocap)
+        have = self.ext_fresh | ~use_ext
+        self.ext_fresh[:] = False
+        r = np.where(use_ext, ext_std * ext_std, MOCAP_NOISE**2 + 1e-8)[:, None]
+        r = np.where(have[:, None], r, np.inf)
+        self._correct(z, r)
+        # attitude: small random error rotation
+        self._draw_attitude_offset()
+        self.att_var += 0.1 * (ATTITUDE_NOISE**2 - self.att_var)
+
+    def _correct(self, z: np.ndarray, r: np.ndarray) -> None:
+        """Scalar Joseph-form update with H = [1, 0] for every drone and axis."""
+        s = self.p00 + r
+        k0 = np.where(np.isfinite(s), self.p00 / s, 0.0)
+        k1 = np.where(np.isfinite(s), self.p01 / s, 0.0)
+        innovation = z - self.position
+        self.position += k0 * innovation
+        self.velocity += k1 * innovation
+        r_fin = np.where(np.isfinite(r), r, 0.0)
+        a, c = 1.0 - k0, -k1
+        p00, p01, p11 = self.p00, self.p01, self.p11
+        n00 = a * a * p00 + r_fin * k0 * k0
+        n01 = a * (c * p00 + p01) + r_fin * k0 * k1
+        n11 = c * c * p00 + 2.0 * c * p01 + p11 + r_fin * k1 * k1
+        np.clip(n00, MIN_COVARIANCE, MAX_COVARIANCE, out=self.p00)
+        np.clip(n11, MIN_COVARIANCE, MAX_COVARIANCE, out=self.p11)
+        np.clip(n01, -MAX_COVARIANCE, MAX_COVARIANCE, out=self.p01)
+
+    def _draw_attitude_offset(self) -> None:
+        v = self.rng.normal(0.0, ATTITUDE_NOISE / 2.0, (self.count, 3))
+        q = np.concatenate([np.ones((self.count, 1)), v], axis=1)
+        q /= np.linalg.norm(q, axis=1, keepdims=True)
+        self.attitude_offset_quat = q
+        self.attitude_offset = quat_to_rotation(q)
