@@ -1,0 +1,180 @@
+"""``cf params (show | diff | push) PROFILE (--swarm SWARM.toml | --sim N)``.
+
+PROFILE is a built-in profile name (``mellinger``, ``pid``, ``kalman-mocap``)
+or a path to a profile TOML.  Tables go to stderr (rich); ``--json`` prints
+one JSON document on stdout.  Exit codes: 2 for a bad profile, 1 when a
+drone cannot be reached or a push failed (that drone is rolled back).
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Callable, Mapping
+from typing import Any
+
+import click
+from rich.console import Console
+from rich.markup import escape
+from rich.table import Table
+
+from firmware_params.profiles import Profile, ProfileError, builtin_profiles, load_profile
+from firmware_params.schema import SCHEMA
+from groundstation.params_ops import DRONE_TIMEOUT, OP_TIMEOUT, diff_all, push_all
+
+from .common import SwarmSpec, connect, open_swarm, swarm_options
+from .errors import InputError, OperationalError
+
+_STATUS_STYLE = {"ok": "green", "in_sync": "green", "refused": "yellow",
+                 "rolled_back": "red", "failed": "bold red"}
+
+
+def _console() -> Console:
+    return Console(stderr=True, highlight=False)
+
+
+def load_or_input_error(ref: str) -> Profile:
+    """The profile ``ref`` or `InputError` (exit 2) naming file, line and parameter."""
+    try:
+        return load_profile(ref)
+    except ProfileError as exc:
+        raise InputError(str(exc)) from exc
+
+
+def _fmt(name: str, value: Any) -> str:
+    if value is None:
+        return "—"
+    spec = SCHEMA.get(name)
+    return spec.format(value) if spec else str(value)
+
+
+def _with_links(spec: SwarmSpec, timeout: float, work: Callable[[Mapping[str, Any]], Any]) -> Any:
+    with open_swarm(spec) as swarm, connect(swarm, timeout=timeout, wait_params=True) as links:
+        return work(links)
+
+
+def _emit(document: dict) -> None:
+    click.echo(json.dumps(document, indent=2, default=float))
+
+
+def _common(func: Callable[..., Any]) -> Callable[..., Any]:
+    func = click.option("--json", "as_json", is_flag=True,
+                        help="Print one JSON document on stdout.")(func)
+    func = click.option("--timeout", type=click.FloatRange(min=0.1), default=10.0,
+                        show_default=True, help="Connection deadline (s).")(func)
+    func = swarm_options(func)
+    return click.argument("profile")(func)
+
+
+@click.group(name="params", epilog="Built-in profiles: " + ", ".join(builtin_profiles()))
+def command() -> None:
+    """Firmware parameter profiles, checked against each drone's parameter table."""
+
+
+@command.command()
+@_common
+def show(profile: str, swarm_spec: SwarmSpec, timeout: float, as_json: bool) -> None:
+    """Live values of the profile's parameters on every drone."""
+    prof = load_or_input_error(profile)
+    diffs = _with_links(swarm_spec, timeout, lambda links: diff_all(links, prof))
+    if as_json:
+        _emit({"profile": prof.to_json(),
+               "drones": {n: {"values": d.values, "error": d.error} for n, d in diffs.items()}})
+    else:
+        table = Table(title=f"profile {prof.name}: live values", title_justify="left")
+        table.add_column("parameter")
+        table.add_column("profile", style="cyan")
+        for name in diffs:
+            table.add_column(name, justify="right")
+        for key, target in prof.items():
+            cells = []
+            for d in diffs.values():
+                cell = _fmt(key, d.values.get(key))
+                differs = any(c.name == key for c in d.changes) or key in d.problems
+                cells.append(f"[yellow]{cell}[/]" if differs else cell)
+            table.add_row(key, _fmt(key, target), *cells)
+        console = _console()
+        console.print(table)
+        _print_errors(console, {n: d.error for n, d in diffs.items()})
+    _fail_on_errors({n: d.error for n, d in diffs.items()})
+
+
+@command.command()
+@_common
+def diff(profile: str, swarm_spec: SwarmSpec, timeout: float, as_json: bool) -> None:
+    """What a push would change on each drone (current -> profile value)."""
+    prof = load_or_input_error(profile)
+    diffs = _with_links(swarm_spec, timeout, lambda links: diff_all(links, prof))
+    in_sync = all(d.in_sync for d in diffs.values())
+    if as_json:
+        _emit({"profile": prof.name, "in_sync": in_sync,
+               "drones": {n: d.to_json() for n, d in diffs.items()}})
+    else:
+        console = _console()
+        if in_sync:
+            console.print(f"[green]in sync:[/] all {len(diffs)} drone(s) already hold profile "
+                          f"{prof.name} ({len(prof)} parameters)")
+        else:
+            table = Table(title=f"profile {prof.name}: changes a push would make",
+                          title_justify="left")
+            for column in ("drone", "parameter", "current", "", "profile"):
+                table.add_column(column)
+            for name, d in diffs.items():
+                for c in d.changes:
+                    table.add_row(name, c.name, _fmt(c.name, c.before), "→",
+                                  _fmt(c.name, c.target))
+                for key, why in d.problems.items():
+                    table.add_row(name, key, "[yellow]cannot push[/]", "", escape(why))
+                if d.in_sync:
+                    table.add_row(name, "[green]in sync[/]", "", "", "")
+            console.print(table)
+            total = sum(len(d.changes) for d in diffs.values())
+            console.print(f"{total} change(s) on {sum(not d.in_sync for d in diffs.values())} "
+                          f"of {len(diffs)} drone(s)")
+        _print_errors(console, {n: d.error for n, d in diffs.items()})
+    _fail_on_errors({n: d.error for n, d in diffs.items()})
+
+
+@command.command()
+@_common
+@click.option("--persist", is_flag=True,
+              help="Also store the persistent parameters in each drone's EEPROM.")
+@click.option("--op-timeout", type=click.FloatRange(min=0.05), default=OP_TIMEOUT,
+              show_default=True, help="Deadline per parameter read/write/store (s).")
+def push(profile: str, swarm_spec: SwarmSpec, timeout: float, as_json: bool, persist: bool,
+         op_timeout: float) -> None:
+    """Write the profile to every drone, verify, roll a drone back if any write fails."""
+    prof = load_or_input_error(profile)
+    results = _with_links(swarm_spec, timeout,
+                          lambda links: push_all(links, prof, persist=persist,
+                                                 timeout=DRONE_TIMEOUT, op_timeout=op_timeout))
+    ok = all(r.ok for r in results.values())
+    if as_json:
+        _emit({"profile": prof.name, "ok": ok, "persist": persist,
+               "drones": {n: r.to_json() for n, r in results.items()}})
+    else:
+        table = Table(title=f"push {prof.name}", title_justify="left")
+        for column in ("drone", "status", "changed", "persisted", "detail"):
+            table.add_column(column)
+        for name, r in results.items():
+            detail = r.error or "; ".join(f"{k}: {v}" for k, v in r.problems.items())
+            if r.rollback_errors:
+                detail += " | " + "; ".join(r.rollback_errors)
+            style = _STATUS_STYLE.get(r.status, "")
+            table.add_row(name, f"[{style}]{r.status}[/]", str(len(r.changes)),
+                          str(len(r.persisted)) if persist else "-", escape(detail))
+        _console().print(table)
+    if not ok:
+        bad = [f"{n} ({r.status})" for n, r in results.items() if not r.ok]
+        raise OperationalError(f"profile {prof.name} not applied on {', '.join(bad)}")
+
+
+def _print_errors(console: Console, errors: Mapping[str, str | None]) -> None:
+    for name, error in errors.items():
+        if error:
+            console.print(f"[red]{escape(name)}: {escape(error)}[/]")
+
+
+def _fail_on_errors(errors: Mapping[str, str | None]) -> None:
+    bad = {n: e for n, e in errors.items() if e}
+    if bad:
+        raise OperationalError("; ".join(f"{n}: {e}" for n, e in bad.items()))
