@@ -194,7 +194,7 @@ class SwarmFlight:
     # -- phases ----------------------------------------------------------------------------
     def _takeoff(self) -> None:
         self._event("arming")
-        self._each(lambda d: d.scf.cf.platform.send_arming_request(True))
+        self._each(lambda d: d.scf.cf.supervisor.send_arming_request(True))
         self._wait(0.2)
         self._event("takeoff")
         for d in self._active():

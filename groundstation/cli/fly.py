@@ -1,0 +1,154 @@
+"""``cf fly``: upload a plan to the swarm and fly it, synchronised."""
+
+from __future__ import annotations
+
+import json
+import sys
+from contextlib import ExitStack
+from pathlib import Path
+
+import click
+from rich.console import Console
+from rich.table import Table
+
+from groundstation.cli.common import SwarmSpec, connect, open_swarm, swarm_options
+from groundstation.cli.errors import InputError, OperationalError
+
+stderr = Console(stderr=True)
+
+
+def read_plan(path: str) -> dict:
+    try:
+        document = json.loads(Path(path).read_text())
+    except OSError as exc:
+        raise InputError(f"{path}: cannot read: {exc.strerror}") from exc
+    except json.JSONDecodeError as exc:
+        raise InputError(f"{path}: not JSON: {exc}") from exc
+    from groundstation.missionrun import plan_trajectories
+
+    try:
+        plan_trajectories(document)
+    except ValueError as exc:
+        raise InputError(f"{path}: {exc}") from exc
+    return document
+
+
+def floor_positions(document: dict) -> list[list[float]]:
+    """Where each plan drone stands before take-off (plan 'floor', else under 'start')."""
+    return [d.get("floor") or [d["start"][0], d["start"][1], 0.0] for d in document["drones"]]
+
+
+def sim_floors(document: dict, count: int) -> list[list[float]]:
+    """Floor positions for ``count`` simulated drones: the plan's, then spares off to the side."""
+    floors = floor_positions(document)
+    if count < len(floors):
+        raise InputError(f"the plan has {len(floors)} drones but --sim gives {count}")
+    return floors + [[0.5 * i, -1.8, 0.0] for i in range(count - len(floors))]
+
+
+def result_table(result) -> Table:
+    table = Table(title="flight", title_style="bold")
+    for col in ("drone", "status", "RMSE cm", "max cm", "upload", "note"):
+        table.add_column(col, justify="right" if "cm" in col else "left")
+    for d in result.drones:
+        upload = d.upload
+        up = "skipped" if upload.get("skipped") else (
+            f"{upload.get('bytes', '?')} B" if upload else "-")
+        table.add_row(d.name, d.status if d.status == "landed" else f"[red]{d.status}[/]",
+                      "-" if d.rmse is None else f"{100 * d.rmse:.1f}",
+                      "-" if d.max_error is None else f"{100 * d.max_error:.1f}", up, d.message)
+    skew = "-" if result.start_skew_ms is None else f"{result.start_skew_ms:.2f} ms"
+    table.caption = f"start skew {skew} ({result.skew_source})"
+    return table
+
+
+def run_flight(document: dict, swarm_spec: SwarmSpec, *, log_path=None, fmt="auto",
+               checks=True, timeout=20.0):
+    """Connect, upload, fly and measure; returns a MissionResult. Raises click errors."""
+    from groundstation.flight import FlightAborted
+    from groundstation.missionrun import DEFAULT_PREFLIGHT, UploadFailed, fly_mission, upload_plan
+
+    floors = sim_floors(document, swarm_spec.sim) if swarm_spec.is_sim else None
+    with ExitStack() as stack:
+        swarm = stack.enter_context(open_swarm(swarm_spec, initial_positions=floors))
+        with stderr.status(f"connecting {len(swarm)} drone(s)"):
+            connections = stack.enter_context(connect(swarm, timeout=timeout))
+        stderr.print(f"connected {len(swarm)} drone(s)")
+        _apply_profiles(swarm, connections)
+        recorder = None
+        if log_path is not None:
+            from groundstation.telemetry.recorder import FlightRecorder
+
+            recorder = stack.enter_context(FlightRecorder(
+                log_path, list(connections), truth=swarm.sim is not None))
+
+        def upload(conns, plan):
+            return upload_plan(conns, plan, fmt=fmt, console=stderr)
+
+
+        try:
+            return fly_mission(document, swarm, connections, upload=upload, recorder=recorder,
+                               on_event=lambda m: stderr.print(f"[cyan]•[/] {m}"),
+                               preflight=DEFAULT_PREFLIGHT if checks else None)
+        except (FlightAborted, UploadFailed) as exc:
+            raise OperationalError(str(exc)) from exc
+        except ValueError as exc:
+            raise InputError(str(exc)) from exc
+
+
+def _apply_profiles(swarm, connections) -> None:
+    """Each drone's firmware_profile from swarm.toml, before take-off."""
+    profiled = [d for d in swarm if d.firmware_profile]
+    if not profiled:
+        return
+    try:
+        from groundstation.params_ops import apply_profile
+    except ImportError:
+        stderr.print("[yellow]firmware profiles not supported in this build; skipped[/]")
+        return
+    for d in profiled:
+        result = apply_profile(connections[d.name], d.firmware_profile)
+        stderr.print(f"{d.name}: profile {d.firmware_profile}: {result}")
+
+
+def flight_options(f):
+    for option in reversed([
+        click.option("--log", "log_path", type=click.Path(dir_okay=False),
+                     help="Record the flight to this MCAP file (opens in Foxglove)."),
+        click.option("--format", "fmt", type=click.Choice(["auto", "poly4d", "compressed"]),
+                     default="auto", show_default=True, help="On-board trajectory format."),
+        click.option("--skip-checks", is_flag=True, help="Fly without pre-flight checks."),
+        click.option("--json", "as_json", is_flag=True, help="Print the results as JSON."),
+    ]):
+        f = option(f)
+    return swarm_options(f)
+
+
+def report(result, as_json: bool) -> None:
+    stderr.print(result_table(result))
+    if as_json:
+        json.dump(result.to_json(), sys.stdout, indent=1)
+        sys.stdout.write("\n")
+    if not result.ok:
+        raise OperationalError("not every drone completed its flight (see the table)")
+
+
+@click.command("fly")
+@click.argument("plan_path", metavar="PLAN.json", type=click.Path(dir_okay=False))
+@flight_options
+def command(plan_path, swarm_spec, log_path, fmt, skip_checks, as_json) -> None:
+    """Upload PLAN.json and fly it: take off, start together, land.
+
+    \b
+    Examples:
+      cf fly plan.json --sim 4 --sim-speed 4 --log flight.mcap
+      cf fly plan.json --swarm swarm.toml
+
+    Every drone's trajectory is uploaded (skipped when its memory already holds
+    the same bytes), verified, and started by one broadcast.  Ctrl-C lands every
+    drone; a second Ctrl-C stops the motors.
+    """
+    document = read_plan(plan_path)
+    result = run_flight(document, swarm_spec, log_path=log_path, fmt=fmt,
+                        checks=not skip_checks)
+    report(result, as_json)

@@ -1,0 +1,65 @@
+"""``cf mission``: plan + upload + fly + summary, in one command."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import click
+
+from groundstation.cli.errors import SafetyRefusal
+from groundstation.cli.fly import flight_options, report, run_flight, stderr
+from groundstation.cli.plan import load_any_mission, make_plan, plan_table, report_violations
+
+
+@click.command("mission")
+@click.argument("mission_path", metavar="MISSION.toml", type=click.Path(dir_okay=False))
+@click.option("-o", "--output", default=None, type=click.Path(dir_okay=False),
+              help="Also write the plan here.")
+@click.option("--force", is_flag=True, help="Fly a plan that violates the limits (dangerous).")
+@flight_options
+@click.option("--seed", default=0, show_default=True, help="Seed of the ordering heuristic.")
+def command(mission_path, output, force, swarm_spec, log_path, fmt, seed, skip_checks,
+            as_json) -> None:
+    """Plan MISSION.toml, upload it, fly it and summarise the flight.
+
+    \b
+    Examples:
+      cf mission examples/four_drones.toml --sim 4
+      cf mission examples/four_drones.toml --sim 4 --sim-speed 4 --log flight.mcap
+      cf mission mission.toml --swarm swarm.toml
+
+    The whole product in one command: the plan is refused (exit 3) if it
+    breaks a limit, then every drone gets its own trajectory, all start
+    together, and a per-drone table reports tracking error and start skew.
+    """
+    mission = load_any_mission(mission_path, None, None, None)
+    with stderr.status(f"planning {len(mission.jobs)} jobs for {mission.drone_count} drone(s)"):
+        plan = make_plan(mission, seed)
+    stderr.print(plan_table(plan))
+    if not plan.ok:
+        report_violations(plan)
+        if not force:
+            raise SafetyRefusal("plan refused: it breaks the limits above; nothing was flown")
+    document = plan.to_json(mission_path)
+    if output:
+        Path(output).write_text(json.dumps(document, indent=1))
+    result = run_flight(document, swarm_spec, log_path=log_path, fmt=fmt,
+                        checks=not skip_checks)
+    if log_path:
+        _summary(log_path)
+    report(result, as_json)
+
+
+def _summary(log_path: str) -> None:
+    try:
+        from groundstation.analysis.summary import summarize
+    except ImportError:
+        return
+    try:
+        summary = summarize(log_path)
+    except Exception as exc:  # the flight itself succeeded; say why there is no summary
+        stderr.print(f"[yellow]no log summary: {exc}[/]")
+        return
+    stderr.print(f"flight log: {log_path} ({len(summary.drones)} drones); "
+                 f"`cf log summary {log_path}` for details, `cf log plot` for pictures")

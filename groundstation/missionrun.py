@@ -1,0 +1,261 @@
+"""From a plan document to a flown, measured swarm flight (``cf fly`` / ``cf mission``).
+
+connect → apply firmware profile → upload and verify → monitor (and record) →
+synchronised flight → per-drone results: tracking error against the plan and
+start skew (simulator truth when there is one, telemetry otherwise).
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from groundstation.broadcast import SimBroadcaster, broadcaster_for
+from groundstation.flight import (
+    FlightDrone,
+    FlightReport,
+    PreflightLimits,
+    SwarmFlight,
+    measured_skew_ms,
+)
+from groundstation.monitor import DroneMonitor, log_toc_names
+from trajectories.polynomial import PiecewisePolynomial
+
+TRAJECTORY_ID = 1
+DEFAULT_PREFLIGHT = PreflightLimits()
+
+
+@dataclass
+class DroneResult:
+    name: str
+    status: str
+    message: str = ""
+    rmse: float | None = None  # m, flown (truth or estimate) vs plan
+    max_error: float | None = None  # m
+    upload: dict = field(default_factory=dict)
+
+    def to_json(self) -> dict:
+        return {k: v for k, v in self.__dict__.items()}
+
+
+@dataclass
+class MissionResult:
+    drones: list[DroneResult]
+    start_skew_ms: float | None
+    skew_source: str
+    interrupted: bool = False
+
+    @property
+    def ok(self) -> bool:
+        return not self.interrupted and all(d.status == "landed" for d in self.drones)
+
+    def to_json(self) -> dict:
+        return {"ok": self.ok, "start_skew_ms": self.start_skew_ms,
+                "skew_source": self.skew_source, "interrupted": self.interrupted,
+                "drones": [d.to_json() for d in self.drones]}
+
+
+class UploadFailed(RuntimeError):
+    """Some drones' memory could not be written and verified; the message names each."""
+
+
+def upload_plan(connections, trajectories: dict[str, PiecewisePolynomial], fmt: str = "auto",
+                console=None, show_progress: bool = True) -> dict:
+    """Pack and upload each drone's trajectory under TRAJECTORY_ID; UploadFailed if any fails."""
+    from groundstation.upload import FIRST_TRAJECTORY_ID, pack_plans, upload_all
+
+    assert FIRST_TRAJECTORY_ID == TRAJECTORY_ID
+    results = upload_all(connections, pack_plans(trajectories, fmt), console=console,
+                         show_progress=show_progress)
+    failed = [r.error or f"{name}: not verified" for name, r in results.items() if not r.ok]
+    if failed:
+        raise UploadFailed("upload failed:\n  " + "\n  ".join(failed))
+    return results
+
+
+def plan_trajectories(document: dict) -> dict[str, PiecewisePolynomial]:
+    """name -> trajectory from a ``cf-plan/1`` document (ValueError naming the drone)."""
+    if document.get("format") != "cf-plan/1":
+        raise ValueError(f"not a cf plan (format {document.get('format')!r}, want 'cf-plan/1')")
+    out = {}
+    for drone in document.get("drones", []):
+        try:
+            out[drone["name"]] = PiecewisePolynomial.from_plan_pieces(drone["pieces"])
+        except (KeyError, ValueError) as exc:
+            raise ValueError(f"plan drone {drone.get('name', '?')}: {exc}") from exc
+    if not out:
+        raise ValueError("the plan has no drones")
+    return out
+
+
+def match_drones(plan: dict[str, PiecewisePolynomial], swarm) -> dict[str, object]:
+    """Plan drone -> swarm drone by name; every plan drone needs a swarm drone."""
+    missing = [name for name in plan if name not in swarm.names]
+    if missing:
+        raise ValueError(f"plan drone(s) {missing} have no drone in the swarm "
+                         f"({', '.join(swarm.names)})")
+    return {name: swarm[name] for name in plan}
+
+
+class _TruthTracker:
+    """Samples the simulator's true positions on its own clock, for errors and skew."""
+
+    def __init__(self, sim, recorder, index: dict[str, int]) -> None:
+        self.sim, self.recorder, self.index = sim, recorder, index  # name -> simulator drone
+        self.samples: list[tuple[float, dict[str, np.ndarray]]] = []
+
+    def sample(self) -> None:
+        with self.sim.runner.lock:
+            now = self.sim.swarm.time
+            truth = self.sim.swarm.truth_position
+            position = {name: truth[i].copy() for name, i in self.index.items()}
+            clocks = {name: self.sim.firmware.drone_time_ms(i) for name, i in self.index.items()}
+        self.samples.append((now, position))
+        if self.recorder is not None:
+            for name, p in position.items():
+                x, y, z = (float(v) for v in p)
+                self.recorder.record_truth(name, clocks[name], {"x": x, "y": y, "z": z})
+
+    def path(self, name: str) -> tuple[np.ndarray, np.ndarray]:
+        """Simulator times (s) and true positions (N, 3) of one drone."""
+        times = np.array([t for t, _ in self.samples])
+        return times, np.stack([p[name] for _, p in self.samples])
+
+
+def tracking_errors(traj: PiecewisePolynomial, times: np.ndarray, flown: np.ndarray,
+                    start_time: float) -> tuple[float, float]:
+    """RMSE and max of |flown - planned| over the trajectory's span (m)."""
+    t = times - start_time
+    inside = (t >= 0) & (t <= traj.duration)
+    if not np.any(inside):
+        return float("nan"), float("nan")
+    error = np.linalg.norm(flown[inside] - traj.evaluate(t[inside]).position, axis=1)
+    return float(np.sqrt(np.mean(error**2))), float(error.max())
+
+
+def fly_mission(document: dict, swarm, connections, *, upload: Callable | None = None,
+                recorder=None, on_event: Callable[[str], None] | None = None,
+                preflight: PreflightLimits | None = DEFAULT_PREFLIGHT) -> MissionResult:
+    """Upload the plan, fly it synchronised and measure it. ``connections``: name -> scf."""
+    plan = plan_trajectories(document)
+    drones_cfg = match_drones(plan, swarm)
+    upload_results = upload(connections, plan) if upload is not None else {}
+    flight_drones, attachments = [], []
+    for name, traj in plan.items():
+        scf = connections[name]
+        monitor = DroneMonitor(name)
+        monitor.start(scf.cf, available=log_toc_names(scf.cf))
+        if recorder is not None:
+            from groundstation.telemetry.attach import attach
+
+            attachments.append(attach(recorder, scf, name, drones_per_radio=len(plan)))
+            t = np.linspace(0.0, traj.duration, 200)
+            recorder.record_plan(name, traj.evaluate(t).position, duration=traj.duration)
+        flight_drones.append(FlightDrone(
+            name=name, scf=scf, trajectory=traj, monitor=monitor,
+            floor=np.asarray(drones_cfg[name].initial_position, dtype=float),
+            group_mask=drones_cfg[name].group_mask, trajectory_id=TRAJECTORY_ID))
+    sim = getattr(swarm, "sim", None)
+    broadcaster = (SimBroadcaster(sim) if sim is not None
+                   else broadcaster_for(swarm.uris, [connections[n] for n in plan]))
+    def event(message: str) -> None:
+        if recorder is not None:
+            recorder.event("flight", detail=message)
+        if on_event is not None:
+            on_event(message)
+
+    flight = SwarmFlight(flight_drones, broadcaster, on_event=event, preflight_limits=preflight)
+    truth = None
+    if sim is not None:
+        index = {name: int(drones_cfg[name].uri.split("://", 1)[1]) for name in plan}
+        truth = _TruthTracker(sim, recorder, index)
+    try:
+        report = _run_with_truth(flight, truth)
+    finally:
+        for d in flight_drones:
+            d.monitor.stop()
+        for attachment in attachments:
+            attachment.stop()
+    return _results(plan, report, flight_drones, truth, upload_results)
+
+
+def _run_with_truth(flight: SwarmFlight, truth: _TruthTracker | None) -> FlightReport:
+    if truth is None:
+        return flight.run()
+    import threading
+
+    done = threading.Event()
+
+    def sampler() -> None:
+        while not done.is_set():
+            truth.sample()
+            time.sleep(0.01)
+
+    thread = threading.Thread(target=sampler, name="truth-sampler", daemon=True)
+    thread.start()
+    try:
+        return flight.run()
+    finally:
+        done.set()
+        thread.join(1.0)
+
+
+def _results(plan, report: FlightReport, drones, truth, uploads) -> MissionResult:
+    results, skew, source = [], measured_skew_ms(report), "telemetry"
+    truth_starts = {}
+    if truth is not None and truth.samples:
+        for d in drones:
+            start = truth_start_time(d.trajectory, *truth.path(d.name))
+            if start is not None:
+                truth_starts[d.name] = start
+        if len(truth_starts) > 1:
+            skew = 1000.0 * (max(truth_starts.values()) - min(truth_starts.values()))
+            source = "simulator truth"
+    for d in drones:
+        outcome = report.outcomes[d.name]
+        rmse = max_error = None
+        if truth is not None and d.name in truth_starts:
+            times, flown = truth.path(d.name)
+            rmse, max_error = tracking_errors(d.trajectory, times, flown, truth_starts[d.name])
+        results.append(DroneResult(d.name, outcome.status, outcome.message, rmse, max_error,
+                                   _upload_json(uploads.get(d.name))))
+    return MissionResult(results, skew, source if skew is not None else "none",
+                         report.interrupted)
+
+
+def _upload_json(result) -> dict:
+    if result is None:
+        return {}
+    if hasattr(result, "to_json"):
+        return result.to_json()
+    return dict(getattr(result, "__dict__", {}))
+
+
+def truth_start_time(traj: PiecewisePolynomial, times: np.ndarray, flown: np.ndarray,
+                     threshold: float = 0.05) -> float | None:
+    """Simulator time the drone's trajectory started, from its true path.
+
+    Finds the best time offset aligning the flown path with the plan (least
+    squares over a grid refined twice); the controller's lag is common to all
+    drones, so differences between drones are the start skew.
+    """
+    start = traj.evaluate(0.0).position[0]
+    moved = np.nonzero(np.linalg.norm(flown - start, axis=1) > threshold)[0]
+    if moved.size == 0:
+        return None
+    onset = times[moved[0]]
+    t_plan = np.arange(0.0, traj.duration, 0.001)
+    d_plan = np.linalg.norm(traj.evaluate(t_plan).position - start, axis=1)
+    k = int(np.argmax(d_plan > threshold))
+    guess = onset - t_plan[k]
+    window = (times >= guess) & (times <= guess + min(traj.duration, 3.0))
+    best = guess
+    for span, step in ((0.1, 0.005), (0.005, 0.0002)):
+        offsets = best + np.arange(-span, span + step / 2, step)
+        costs = [np.mean(np.sum((flown[window] - traj.evaluate(times[window] - o).position)
+                                ** 2, axis=1)) for o in offsets]
+        best = float(offsets[int(np.argmin(costs))])
+    return best
