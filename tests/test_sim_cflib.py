@@ -214,3 +214,37 @@ def test_localization_supervisor_and_setpoint_stop(sim, tmp_path):
     assert extpos[1]["quaternion"].tolist() == [1.0, 0.0, 0.0, 0.0]
     assert sim.swarm.armed[0] and not sim.swarm.armed[1]
     wait_until(lambda: "stop_motors" in sim.swarm.names())  # close_link's zero-thrust setpoint
+
+
+def test_full_stack_flight_with_the_physics(tmp_path):
+    """Arm, take off, fly an uploaded poly4d trajectory, land: the real SimSwarm flies it."""
+    from groundstation.sim.inprocess import start_inprocess
+    from trajectories.polynomial import rest_to_rest
+
+    traj = rest_to_rest(np.array([0.0, 0.0, 0.5, 0.0]), np.array([0.6, 0.3, 0.8, 0.5]), 2.0)
+    with start_inprocess(2, initial_positions=[[0, 0, 0], [1, 0, 0]], speed=4.0) as sim:
+        swarm = sim.swarm
+        scf = connect(sim.uris[0], tmp_path)
+        try:
+            cf = scf.cf
+            cf.supervisor.send_arming_request(True)
+            wait_until(lambda: swarm.armed[0])
+            cf.high_level_commander.takeoff(0.5, 1.0)
+            wait_until(lambda: abs(swarm.truth_position[0, 2] - 0.5) < 0.05, timeout=20)
+            mem = trajectory_memory(cf)
+            coefficients = traj.coefficients[0]
+            mem.trajectory = [Poly4D(float(traj.durations[0]),
+                                     *(Poly4D.Poly(list(map(float, coefficients[axis])))
+                                       for axis in range(4)))]
+            assert mem.write_data_sync()
+            cf.high_level_commander.define_trajectory(1, 0, 1)
+            cf.high_level_commander.start_trajectory(1)
+            wait_until(lambda: swarm.hl_state[0] == "trajectory", timeout=20)
+            wait_until(lambda: swarm.hl_state[0] != "trajectory", timeout=20)
+            np.testing.assert_allclose(swarm.truth_position[0], [0.6, 0.3, 0.8], atol=0.08)
+            cf.high_level_commander.land(0.0, 1.5)
+            wait_until(lambda: swarm.truth_position[0, 2] < 0.05, timeout=20)
+        finally:
+            scf.close_link()
+        assert swarm.truth_position[1, 2] < 0.01  # the other drone never moved
+        assert not swarm.crashed.any()

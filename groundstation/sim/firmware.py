@@ -25,7 +25,7 @@ from groundstation.sim.hlcommander import HighLevelCommander
 from groundstation.sim.logblocks import LogService
 from groundstation.sim.memory import MemoryService
 from groundstation.sim.params import ParamService
-from groundstation.sim.toc import Toc, TocEntry
+from groundstation.sim.toc import Toc
 
 logger = logging.getLogger(__name__)
 
@@ -68,15 +68,16 @@ class SimFirmware:
         self.hl = HighLevelCommander(swarm, lambda i: self.memory.trajectory[i])
         self.supervisor = platform.SupervisorState(swarm)
         self.logs = [LogService(self.log_toc) for _ in range(self.count)]
-        self._banner_pending = np.full(self.count, bool(banner))
+        self._banner_pending = [bool(banner)] * self.count
+        self._boot = [int(v) for v in self.boot_offsets_ms]
         self._cache_time: float | None = None
-        self._cache: dict[str, np.ndarray] = {}
+        self._cache: dict[str, list[float]] = {}
 
     # clock ---------------------------------------------------------------
     def drone_time_ms(self, index: int) -> int:
         """Drone ``index``'s clock (ms since its boot)."""
         # the epsilon keeps sums of clock steps (0.002 + 0.002 + ...) on their millisecond
-        return int(self.boot_offsets_ms[index]) + int(np.floor(self.swarm.time * 1000.0 + 1e-3))
+        return self._boot[index] + int(self.swarm.time * 1000.0 + 1e-3)
 
     # incoming ------------------------------------------------------------
     def receive(self, index: int, header: int, data: bytes) -> list[crtp.Packet]:
@@ -117,34 +118,36 @@ class SimFirmware:
     def poll(self, index: int) -> list[crtp.Packet]:
         """Asynchronous packets of drone ``index`` due at the swarm's current time."""
         try:
-            if not 0 <= index < self.count:
-                return []
-            packets = self._banner(index)
+            packets = self._banner(index) if self._banner_pending[index] else []
             service = self.logs[index]
-            if service.blocks:
-                now = self.drone_time_ms(index)
-                packets += service.due(now, lambda entry: self._log_value(index, entry))
-            return packets
+            due = service.next_due_ms
+            if due is None:
+                return packets
+            now = self._boot[index] + int(self.swarm.time * 1000.0 + 1e-3)
+            if now < due:
+                return packets
+            return packets + service.due(now, lambda names: self._values(index, names))
         except Exception:
             logger.exception("drone %d: poll failed", index)
             return []
 
     def _banner(self, index: int) -> list[crtp.Packet]:
-        if not self._banner_pending[index]:
-            return []
         self._banner_pending[index] = False
         text = CONSOLE_BANNER.format(index=index).encode("ascii")
         return [crtp.packet(crtp.PORT_CONSOLE, 0, text[i : i + crtp.MAX_DATA])
                 for i in range(0, len(text), crtp.MAX_DATA)]
 
-    def _log_value(self, index: int, entry: TocEntry) -> float:
-        """Current value of a log variable, one swarm.get per variable and time step."""
+    def _values(self, index: int, names: tuple[str, ...]) -> list[float]:
+        """Current values of log variables; one swarm.get per variable and time step."""
         now = self.swarm.time
         if now != self._cache_time:
             self._cache_time = now
             self._cache = {}
-        values = self._cache.get(entry.complete_name)
-        if values is None:
-            values = np.asarray(self.swarm.get(entry.complete_name), dtype=float)
-            self._cache[entry.complete_name] = values
-        return float(values[index])
+        cache = self._cache
+        out = []
+        for name in names:
+            values = cache.get(name)
+            if values is None:
+                values = cache[name] = np.asarray(self.swarm.get(name), dtype=float).tolist()
+            out.append(values[index])
+        return out

@@ -49,9 +49,47 @@ MAX_BLOCKS = 16
 MAX_OPS = 128
 MAX_PAYLOAD = 26
 RAW_MEMORY_ID = 0xFFFF
+_LOG_HEADER = crtp.header(crtp.PORT_LOG, LOG_CH)
 
-ValueSource = Callable[[TocEntry], float]
-"""Current value of a log variable for one drone."""
+ValueSource = Callable[[tuple[str, ...]], list[float]]
+"""Current values of log variables (by complete name) for one drone."""
+
+_UNSIGNED = {1: "B", 2: "H", 4: "I"}
+
+
+def _stored_int(value: float, stored_as: str) -> int:
+    """A simulator value held in an integer variable, then read into a C int."""
+    number = int(round(value)) if math.isfinite(value) else 0
+    return wrap_int(wrap_int(number, stored_as), "int32_t")
+
+
+def _op_codec(stored_as: str, fetch_as: str) -> tuple[str, Callable[[float], float | int]]:
+    """(struct code, value -> packable) for one variable, following the firmware's log task.
+
+    Floats become ints by C truncation and send their low bytes; ints become
+    floats exactly; FP16 uses the firmware's rounding; FP16-stored variables
+    are treated as floats.
+    """
+    stored_float = stored_as in ("float", "FP16")
+    size = SIZES[fetch_as]
+    mask = (1 << (8 * size)) - 1
+    if fetch_as == "float":
+        if stored_float:
+            return "f", to_float32
+        return "f", lambda v: float(_stored_int(v, stored_as))
+    if fetch_as == "FP16":
+        if stored_float:
+            return "H", single2half
+        return "H", lambda v: single2half(float(_stored_int(v, stored_as)))
+    if stored_float:
+        return _UNSIGNED[size], lambda v: c_truncate(to_float32(v)) & mask
+    return _UNSIGNED[size], lambda v: _stored_int(v, stored_as) & mask
+
+
+def convert(value: float, stored_as: str, fetch_as: str) -> bytes:
+    """Bytes of ``value`` held in a ``stored_as`` variable and logged as ``fetch_as``."""
+    code, codec = _op_codec(stored_as, fetch_as)
+    return struct.pack("<" + code, codec(value))
 
 
 @dataclass
@@ -70,27 +108,36 @@ class LogBlock:
     ops: list[LogOp] = field(default_factory=list)
     period_ms: int = 0
     next_due_ms: int | None = None
+    names: tuple[str, ...] = ()
+    _encoder: Callable[[list[float]], bytes] | None = field(default=None, repr=False)
 
     @property
     def length(self) -> int:
         return sum(SIZES[op.fetch_as] for op in self.ops)
 
+    def add(self, op: LogOp) -> None:
+        self.ops.append(op)
+        self.names += (op.entry.complete_name,)
+        self._encoder = None
 
-def convert(value: float, stored_as: str, fetch_as: str) -> bytes:
-    """Bytes of ``value`` held in a ``stored_as`` variable and logged as ``fetch_as``."""
-    if stored_as in ("float", "FP16"):
-        valuef = to_float32(value)
-        valuei = c_truncate(valuef)
-    else:
-        number = int(round(value)) if math.isfinite(value) else 0
-        valuei = wrap_int(wrap_int(number, stored_as), "int32_t")  # held in a C int
-        valuef = to_float32(valuei)
-    if fetch_as == "float":
-        return struct.pack("<f", valuef)
-    if fetch_as == "FP16":
-        return struct.pack("<H", single2half(valuef))
-    size = SIZES[fetch_as]
-    return (valuei & ((1 << (8 * size)) - 1)).to_bytes(size, "little")
+    def encode(self, values: list[float]) -> bytes:
+        """Payload bytes of the block's variables for ``values`` (one per op)."""
+        if self._encoder is None:
+            self._encoder = self._compile()
+        return self._encoder(values)
+
+    def _compile(self) -> Callable[[list[float]], bytes]:
+        codecs = [_op_codec(op.entry.ctype, op.fetch_as) for op in self.ops]
+        packer = struct.Struct("<" + "".join(code for code, _ in codecs))
+        functions = [fn for _, fn in codecs]
+        if all(op.entry.ctype == op.fetch_as == "float" for op in self.ops):
+            def encode_floats(values: list[float]) -> bytes:
+                try:  # struct rounds to float32 itself; only overflow needs the codec
+                    return packer.pack(*values)
+                except OverflowError:
+                    return packer.pack(*map(to_float32, values))
+            return encode_floats
+        return lambda values: packer.pack(*(fn(v) for fn, v in zip(functions, values, strict=True)))
 
 
 class LogService:
@@ -99,10 +146,20 @@ class LogService:
     def __init__(self, toc: Toc):
         self.toc = toc
         self.blocks: dict[int, LogBlock] = {}
+        self.next_due_ms: int | None = None
+        """Earliest timer of any block (drone ms), None when no block runs."""
+        self._ops = 0
+
+    def _retime(self, count_ops: bool = True) -> None:
+        dues = [b.next_due_ms for b in self.blocks.values() if b.next_due_ms is not None]
+        self.next_due_ms = min(dues) if dues else None
+        if count_ops:
+            self._ops = sum(len(block.ops) for block in self.blocks.values())
 
     @property
     def n_ops(self) -> int:
-        return sum(len(block.ops) for block in self.blocks.values())
+        """Variables in all blocks (the firmware has room for 128)."""
+        return self._ops
 
     def handle(self, channel: int, data: bytes, now_ms: int) -> list[crtp.Packet]:
         """Replies to one packet on ``channel`` at drone time ``now_ms``."""
@@ -153,6 +210,7 @@ class LogService:
             result = self.stop(block_id)
         else:
             result = crtp.ENOEXEC
+        self._retime()
         reply = bytes([command, block_id if len(data) > 1 else 0, result])
         return [crtp.packet(crtp.PORT_LOG, CONTROL_CH, reply)]
 
@@ -182,7 +240,8 @@ class LogService:
             entry = self.toc.get(ident) if ident != RAW_MEMORY_ID else None
             if entry is None:
                 return crtp.ENOENT  # raw memory addresses are not simulated
-            block.ops.append(LogOp(entry, fetch_as))
+            block.add(LogOp(entry, fetch_as))
+            self._ops += 1
         return 0
 
     def start(self, block_id: int, period_ms: int, now_ms: int) -> int:
@@ -204,6 +263,8 @@ class LogService:
 
     def due(self, now_ms: int, value: ValueSource) -> list[crtp.Packet]:
         """Data packets of the blocks whose timer fired by drone time ``now_ms``."""
+        if self.next_due_ms is None or now_ms < self.next_due_ms:
+            return []
         fired = [b for b in self.blocks.values()
                  if b.next_due_ms is not None and b.next_due_ms <= now_ms]
         fired.sort(key=lambda b: b.next_due_ms)
@@ -215,11 +276,11 @@ class LogService:
             else:
                 missed = (now_ms - block.next_due_ms) // block.period_ms + 1
                 block.next_due_ms += missed * block.period_ms
+        self._retime(count_ops=False)
         return packets
 
     def _data_packet(self, block: LogBlock, now_ms: int, value: ValueSource) -> crtp.Packet:
         stamp = now_ms & 0xFFFFFF
-        body = bytearray([block.block_id]) + stamp.to_bytes(3, "little")
-        for op in block.ops:
-            body += convert(value(op.entry), op.entry.ctype, op.fetch_as)
-        return crtp.packet(crtp.PORT_LOG, LOG_CH, body)
+        head = bytes((block.block_id & 0xFF, stamp & 0xFF, (stamp >> 8) & 0xFF, stamp >> 16))
+        body = block.encode(value(block.names)) if block.ops else b""
+        return _LOG_HEADER, head + body
