@@ -82,7 +82,7 @@ def show(profile: str, swarm_spec: SwarmSpec, timeout: float, as_json: bool) -> 
     else:
         table = Table(title=f"profile {prof.name}: live values", title_justify="left")
         table.add_column("parameter")
-        table.add_column("profile", style="cyan")
+        table.add_column("profile", style="cyan", justify="right")
         for name in diffs:
             table.add_column(name, justify="right")
         for key, target in prof.items():
