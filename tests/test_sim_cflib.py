@@ -150,6 +150,11 @@ def test_upload_poly4d_and_start_through_high_level_commander(sim, tmp_path):
                        Poly4D.Poly([0.0] * 7 + [0.01]))
         mem.trajectory = [piece, piece]
         assert mem.write_data_sync(start_addr=132)
+        read_back = []
+        cf.mem.mem_read_cb.add_callback(lambda m, addr, data: read_back.append((addr, data)))
+        assert cf.mem.read(mem, 100, 300)  # verification read, 24 bytes a packet
+        wait_until(lambda: read_back)
+        assert read_back == [(100, bytearray(32) + piece.pack() * 2 + bytearray(4))]
         hlc = cf.high_level_commander
         hlc.define_trajectory(7, 132, 2)
         hlc.takeoff(1.0, 2.0)

@@ -98,9 +98,13 @@ class SupervisorState:
         self.armed = np.zeros(n, dtype=bool)
         self.locked = np.zeros(n, dtype=bool)
 
+    def is_locked(self, index: int) -> bool:
+        """Locked by an emergency stop (the swarm's ``locked`` when it keeps one)."""
+        return _flag(self.swarm, "locked", index, bool(self.locked[index]))
+
     def arm(self, index: int, do_arm: bool) -> bool:
         """Arming request: success flag (refused when locked or crashed)."""
-        if self.locked[index] or (do_arm and _flag(self.swarm, "crashed", index)):
+        if self.is_locked(index) or (do_arm and _flag(self.swarm, "crashed", index)):
             return False
         self.swarm.arm(index, bool(do_arm))
         self.armed[index] = bool(do_arm)
@@ -111,7 +115,7 @@ class SupervisorState:
 
     def recover(self, index: int) -> bool:
         """Crash recovery request: success flag."""
-        if self.locked[index]:
+        if self.is_locked(index):
             return False
         recover = getattr(self.swarm, "recover", None)
         if recover is not None:
@@ -133,13 +137,13 @@ class SupervisorState:
             word = int(np.asarray(self.swarm.get("supervisor.info"))[index])
         except (KeyError, ValueError, AttributeError, IndexError, TypeError):
             return self._derived_bitfield(index)
-        if self.locked[index]:
+        if self.is_locked(index):
             word = (word | 1 << BIT_IS_LOCKED) & ~(1 << BIT_CAN_BE_ARMED | 1 << BIT_CAN_FLY)
         return word & 0xFFFF
 
     def _derived_bitfield(self, index: int) -> int:
         crashed = _flag(self.swarm, "crashed", index)
-        locked = bool(self.locked[index])
+        locked = self.is_locked(index)
         armed = self.is_armed(index)
         flying = self._hl_state(index) not in ("idle", "", "stopped") and not crashed
         bits = {
