@@ -156,6 +156,7 @@ FEATURE_PAIRS = (
     + [(i, _ONE) for i in _V]  # v                                             29:32
     + [(i, _ONE) for i in _O]  # Omega                                         32:36
     + [(i, _ONE) for i in _C]  # alpha Omega_cmd                               36:40
+    + [(i, i) for i in _W]  # omega_i^2                                        40:43
 )
 FEATURE_ROWS_A = np.array([i for i, _ in FEATURE_PAIRS])
 FEATURE_ROWS_B = np.array([j for _, j in FEATURE_PAIRS])
@@ -206,7 +207,7 @@ class RigidBodies:
         self._gdt = np.array([0.0, 0.0, -model.gravity])[:, None] * dt
 
     def _feature_map(self, dt: float) -> np.ndarray:
-        """(19, 40) map: features -> [dt v, z_B, dt q', dt omega', dt Omega', T dt/m, |q|^2]."""
+        """(19, 43) map: features -> [dt v, z_B, dt q', dt omega', dt Omega', T dt/m, |q|^2]."""
         m = self.model
         big = np.zeros((len(FEATURE_PAIRS), N_OUT))
         f_qq, f_qw, f_ww, f_om2, f_v, f_om, f_cmd = (
@@ -227,7 +228,9 @@ class RigidBodies:
         alpha = 1.0 - math.exp(-dt / m.rotor_time_constant)
         big[f_om, 13:17] = -alpha * np.eye(4)
         big[f_cmd, 13:17] = np.eye(4)
-        big[f_qq, 18] = _qq_tensor(np.eye(4).reshape(16, 1))[:, 0]  # trace of q q^T
+        # |q|^2 after the Euler step: |q|^2 (1 + |omega|^2 dt^2 / 4) as q' is orthogonal to q
+        big[f_qq, 18] = _qq_tensor(np.eye(4).reshape(16, 1))[:, 0]
+        big[40:43, 18] = dt * dt / 4.0
         self._alpha = alpha
         return big.T.copy()
 
@@ -295,8 +298,7 @@ class RigidBodies:
         acc *= out[17]  # z_B * T dt / m
         acc += self._gdt
         ext[:17] += out[:17]
-        # renormalise with |q|^2 of the step's start: the step itself adds only O(dt^2)
-        ext[6:10] /= np.sqrt(out[18])
+        ext[6:10] /= np.sqrt(out[18])  # renormalise
         if ext[2].min() < 0.0:
             return self._floor()
         return self._no_impact

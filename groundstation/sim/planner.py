@@ -33,9 +33,10 @@ def wrap_angle(a: float) -> float:
 def boundary_piece(start: np.ndarray, end: np.ndarray, duration: float) -> np.ndarray:
     """Coefficients (4, 8) of the 7th-order piece with given end conditions.
 
-    ``start``/``end`` (3, 4): rows position, velocity, acceleration; columns
-    x, y, z, yaw.  Jerk is zero at both ends (the firmware's
-    piecewise_plan_7th_order_no_jerk); with zero rates it equals `rest_to_rest`.
+    ``start``/``end`` (3 or 4, 4): rows position, velocity, acceleration and
+    optionally jerk; columns x, y, z, yaw.  Missing jerk rows are zero (the
+    firmware's piecewise_plan_7th_order_no_jerk); from rest to rest it equals
+    `rest_to_rest`.
     """
     tau = float(duration)
     rows = []
@@ -44,9 +45,10 @@ def boundary_piece(start: np.ndarray, end: np.ndarray, duration: float) -> np.nd
         for k in range(4):
             rows.append(_D[k].T @ powers)
     a = np.array(rows)  # (8, 8): value of derivative k at t, per coefficient
+    start, end = np.atleast_2d(start), np.atleast_2d(end)
     rhs = np.zeros((8, 4))
-    rhs[0:3] = start
-    rhs[4:7] = end
+    rhs[0:len(start)] = start
+    rhs[4:4 + len(end)] = end
     return np.linalg.solve(a, rhs).T
 
 
