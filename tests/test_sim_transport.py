@@ -118,16 +118,15 @@ def test_runner_survives_exceptions_in_the_loop():
     assert runner.errors == 5
 
 
-def test_runner_paces_simulated_time_by_speed():
+def test_runner_sleeps_when_ahead_of_wall_time_and_rebases_when_behind():
     swarm = FakeSwarm(1)
-    runner = SimRunner(swarm, FakeFirmware(swarm), speed=20.0)
-    with runner:
-        start_wall, start_sim = time.perf_counter(), swarm.time
-        runner.wait(lambda: swarm.time - start_sim > 2.0, TIMEOUT)
-        elapsed = time.perf_counter() - start_wall
-    # 2 s simulated at 20x took wall time; it must not have run flat out or at 1x
-    assert swarm.time - start_sim == pytest.approx(2.0, abs=0.1)
-    assert 0.02 < elapsed < 1.5
+    runner = SimRunner(swarm, FakeFirmware(swarm), speed=10.0)  # not started: drive it by hand
+    assert runner._pace(0.0) is False  # first call takes the wall/simulated reference
+    assert runner._pace(0.5) is True  # 0.5 s simulated at 10x is 50 ms of wall time ahead
+    runner._wall0 -= 10.0  # as if the host had stalled for 10 s
+    assert runner._pace(0.6) is False and runner._rebase  # no burst to catch up
+    runner.speed = math.inf
+    assert runner._pace(100.0) is False  # flat out never sleeps
 
 
 def test_zero_latency_request_is_answered_before_time_moves():
