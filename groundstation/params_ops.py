@@ -387,25 +387,49 @@ def run_parallel(links: Mapping[str, Any], work: Callable[[str, Any], T],
     return ordered
 
 
-def push_all(links: Mapping[str, Any], profile: Profile | str | Path, persist: bool = False,
+ProfileArg = Profile | str | Path
+PerDrone = ProfileArg | Mapping[str, ProfileArg]
+
+
+def profiles_for(links: Mapping[str, Any], profile: PerDrone) -> dict[str, Profile]:
+    """One loaded profile per drone: the same for all, or ``{drone: profile}``."""
+    if isinstance(profile, Mapping) and not isinstance(profile, Profile):
+        missing = [n for n in links if n not in profile]
+        if missing:
+            raise KeyError(f"no profile for drone(s) {', '.join(missing)}")
+        cache: dict[str, Profile] = {}
+        out = {}
+        for name in links:
+            ref = profile[name]
+            key = ref.name if isinstance(ref, Profile) else str(ref)
+            out[name] = ref if isinstance(ref, Profile) else cache.setdefault(key, _profile(ref))
+        return out
+    loaded = _profile(profile)
+    return {name: loaded for name in links}
+
+
+def push_all(links: Mapping[str, Any], profile: PerDrone, persist: bool = False,
              timeout: float = DRONE_TIMEOUT, op_timeout: float = OP_TIMEOUT
              ) -> dict[str, DroneResult]:
-    """`apply_profile` on every drone in parallel; each drone rolls back on its own."""
-    profile = _profile(profile)
+    """`apply_profile` on every drone in parallel; each drone rolls back on its own.
+
+    ``profile``: one profile for all drones, or a mapping drone name -> profile.
+    """
+    chosen = profiles_for(links, profile)
     return run_parallel(
-        links, lambda n, scf: apply_profile(scf, profile, persist, n, op_timeout), timeout,
+        links, lambda n, scf: apply_profile(scf, chosen[n], persist, n, op_timeout), timeout,
         lambda n: DroneResult(n, "failed", error=f"{n}: push not finished within {timeout:g} s"))
 
 
-def diff_all(links: Mapping[str, Any], profile: Profile | str | Path,
+def diff_all(links: Mapping[str, Any], profile: PerDrone,
              timeout: float = DRONE_TIMEOUT, op_timeout: float = OP_TIMEOUT
              ) -> dict[str, DroneDiff]:
-    """`diff_drone` on every drone in parallel."""
-    profile = _profile(profile)
+    """`diff_drone` on every drone in parallel (``profile`` as in `push_all`)."""
+    chosen = profiles_for(links, profile)
 
     def work(name: str, scf: Any) -> DroneDiff:
         try:
-            return diff_drone(scf, profile, name, op_timeout)
+            return diff_drone(scf, chosen[name], name, op_timeout)
         except Exception as exc:  # noqa: BLE001 - reported per drone
             return DroneDiff(name, error=str(exc) or type(exc).__name__)
 

@@ -246,3 +246,59 @@ def test_cli_in_sync_line(tmp_path):
                                                      "--sim-speed", "0", "--json"])
     values = json.loads(show.stdout)["drones"]["cf2"]["values"]
     assert values == {"stabilizer.controller": 0, "ctrlMel.kp_xy": pytest.approx(0.4)}
+
+
+def test_silent_drone_times_out_and_is_reported(tmp_path):
+    """A drone that stops answering parameter writes fails on its own, within the deadlines."""
+    with sim_swarm(3, speed=math.inf) as swarm, connect_all(swarm, timeout=30) as links:
+        service = swarm.sim.firmware.params
+        answer = service.handle
+
+        def silent_writes(index, channel, data):
+            return [] if index == 1 and channel == 2 else answer(index, channel, data)
+
+        service.handle = silent_writes
+        results = push_all(links, "mellinger", op_timeout=0.3, timeout=30)
+        assert results["cf2"].status == "failed" and not results["cf2"].ok
+        assert "no answer for stabilizer" in results["cf2"].error
+        assert results["cf2"].rollback_errors  # the restore could not be confirmed either
+        assert results["cf1"].ok and results["cf3"].ok
+        assert swarm.sim.swarm.param(0, "stabilizer.controller") == 2
+        assert swarm.sim.swarm.param(1, "stabilizer.controller") == 0
+
+
+def test_push_over_a_lossy_radio_verifies_every_value():
+    with sim_swarm(2, speed=math.inf, loss=0.3, seed=3) as swarm, \
+            connect_all(swarm, timeout=30) as links:
+        profile = load_profile("pid")
+        results = push_all(links, profile)
+        assert all(r.status == "ok" for r in results.values()), results
+        for i in range(2):
+            for key, value in profile.items():
+                assert same_value(SCHEMA[key].ctype, swarm.sim.swarm.param(i, key), value), key
+        assert all(d.in_sync for d in diff_all(links, profile).values())
+
+
+def test_cli_push_uses_each_drones_firmware_profile_from_swarm_toml(tmp_path):
+    from groundstation.cli import main
+    from groundstation.sim.inprocess import start_inprocess
+
+    (tmp_path / "soft.toml").write_text('extends = "pid"\n[posCtlPid]\nxKp = 1.5\n')
+    swarm_toml = tmp_path / "swarm.toml"
+    swarm_toml.write_text('[all]\nfirmware_profile = "mellinger"\n'
+                          '[drones.cf1]\nuri = "sim://0"\n'
+                          '[drones.cf2]\nuri = "sim://1"\nfirmware_profile = "soft.toml"\n')
+    runner = CliRunner()
+    with start_inprocess(2, speed=math.inf) as sim:
+        result = runner.invoke(main, ["params", "push", "--swarm", str(swarm_toml), "--json"])
+        assert result.exit_code == 0, result.stderr
+        drones = json.loads(result.stdout)["drones"]
+        assert (drones["cf1"]["profile"], drones["cf2"]["profile"]) == ("mellinger", "soft")
+        assert sim.swarm.param(0, "stabilizer.controller") == 2
+        assert sim.swarm.param(1, "stabilizer.controller") == 1
+        assert sim.swarm.param(1, "posCtlPid.xKp") == pytest.approx(1.5)
+        again = runner.invoke(main, ["params", "diff", "--swarm", str(swarm_toml)])
+        assert again.exit_code == 0 and "in sync: all 2 drone(s)" in again.stderr
+    swarm_toml.write_text('[drones.cf1]\nuri = "sim://0"\n')
+    missing = runner.invoke(main, ["params", "diff", "--swarm", str(swarm_toml)])
+    assert missing.exit_code == 2 and "give a PROFILE" in missing.stderr

@@ -10,6 +10,8 @@ from __future__ import annotations
 
 import json
 from collections.abc import Callable, Mapping
+from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
 import click
@@ -20,6 +22,7 @@ from rich.table import Table
 from firmware_params.profiles import Profile, ProfileError, builtin_profiles, load_profile
 from firmware_params.schema import SCHEMA
 from groundstation.params_ops import DRONE_TIMEOUT, OP_TIMEOUT, diff_all, push_all
+from groundstation.swarm import Swarm
 
 from .common import SwarmSpec, connect, open_swarm, swarm_options
 from .errors import InputError, OperationalError
@@ -47,9 +50,57 @@ def _fmt(name: str, value: Any) -> str:
     return spec.format(value) if spec else str(value)
 
 
-def _with_links(spec: SwarmSpec, timeout: float, work: Callable[[Mapping[str, Any]], Any]) -> Any:
-    with open_swarm(spec) as swarm, connect(swarm, timeout=timeout, wait_params=True) as links:
-        return work(links)
+@dataclass(frozen=True)
+class Chosen:
+    """The profile of every drone; ``label`` names it in titles."""
+
+    per_drone: dict[str, Profile]
+
+    @property
+    def label(self) -> str:
+        names = dict.fromkeys(p.name for p in self.per_drone.values())
+        return ", ".join(names) if len(names) <= 3 else f"{len(names)} profiles"
+
+    @property
+    def single(self) -> Profile | None:
+        profiles = list(self.per_drone.values())
+        return profiles[0] if all(p is profiles[0] for p in profiles) else None
+
+    def names(self) -> list[str]:
+        return list(dict.fromkeys(k for p in self.per_drone.values() for k in p))
+
+
+def choose_profiles(ref: str | None, swarm: Swarm) -> Chosen:
+    """PROFILE for every drone, or each drone's ``firmware_profile`` from swarm.toml."""
+    if ref:
+        profile = load_or_input_error(ref)
+        return Chosen({n: profile for n in swarm.names})
+    missing = [d.name for d in swarm if not d.firmware_profile]
+    if missing:
+        raise InputError("give a PROFILE (or set firmware_profile in swarm.toml for "
+                         f"{', '.join(missing)})")
+    base = Path(swarm.source).parent if swarm.source and swarm.source != "sim" else Path()
+    by_ref: dict[str, Profile] = {}
+    per_drone: dict[str, Profile] = {}
+    for drone in swarm:
+        ref_d = str(drone.firmware_profile)
+        if ref_d.endswith(".toml") and not Path(ref_d).is_absolute():
+            ref_d = str(base / ref_d)
+        if ref_d not in by_ref:
+            by_ref[ref_d] = load_or_input_error(ref_d)
+        per_drone[drone.name] = by_ref[ref_d]
+    return Chosen(per_drone)
+
+
+def _session(spec: SwarmSpec, ref: str | None, timeout: float,
+             work: Callable[[Mapping[str, Any], Chosen], Any]) -> tuple[Chosen, Any]:
+    """Check the profiles (exit 2 before any radio traffic), connect, run ``work``."""
+    if ref:
+        load_or_input_error(ref)
+    with open_swarm(spec) as swarm:
+        chosen = choose_profiles(ref, swarm)
+        with connect(swarm, timeout=timeout, wait_params=True) as links:
+            return chosen, work(links, chosen)
 
 
 def _emit(document: dict) -> None:
@@ -62,36 +113,42 @@ def _common(func: Callable[..., Any]) -> Callable[..., Any]:
     func = click.option("--timeout", type=click.FloatRange(min=0.1), default=10.0,
                         show_default=True, help="Connection deadline (s).")(func)
     func = swarm_options(func)
-    return click.argument("profile")(func)
+    return click.argument("profile", required=False)(func)
 
 
 @click.group(name="params", epilog="Built-in profiles: " + ", ".join(builtin_profiles()))
 def command() -> None:
-    """Firmware parameter profiles, checked against each drone's parameter table."""
+    """Firmware parameter profiles, checked against each drone's parameter table.
+
+    PROFILE is a built-in name or a profile .toml; without it, each drone of
+    --swarm uses its firmware_profile from swarm.toml.
+    """
 
 
 @command.command()
 @_common
-def show(profile: str, swarm_spec: SwarmSpec, timeout: float, as_json: bool) -> None:
+def show(profile: str | None, swarm_spec: SwarmSpec, timeout: float, as_json: bool) -> None:
     """Live values of the profile's parameters on every drone."""
-    prof = load_or_input_error(profile)
-    diffs = _with_links(swarm_spec, timeout, lambda links: diff_all(links, prof))
+    chosen, diffs = _session(swarm_spec, profile, timeout,
+                             lambda links, c: diff_all(links, c.per_drone))
     if as_json:
-        _emit({"profile": prof.to_json(),
+        _emit({"profiles": {n: p.name for n, p in chosen.per_drone.items()},
+               "profile": chosen.single.to_json() if chosen.single else None,
                "drones": {n: {"values": d.values, "error": d.error} for n, d in diffs.items()}})
     else:
-        table = Table(title=f"profile {prof.name}: live values", title_justify="left")
+        table = Table(title=f"profile {chosen.label}: live values", title_justify="left")
         table.add_column("parameter")
         table.add_column("profile", style="cyan", justify="right")
         for name in diffs:
             table.add_column(name, justify="right")
-        for key, target in prof.items():
+        for key in chosen.names():
+            targets = {_fmt(key, p[key]) for p in chosen.per_drone.values() if key in p}
             cells = []
-            for d in diffs.values():
-                cell = _fmt(key, d.values.get(key))
+            for name, d in diffs.items():
+                cell = _fmt(key, d.values.get(key)) if key in chosen.per_drone[name] else ""
                 differs = any(c.name == key for c in d.changes) or key in d.problems
                 cells.append(f"[yellow]{cell}[/]" if differs else cell)
-            table.add_row(key, _fmt(key, target), *cells)
+            table.add_row(key, targets.pop() if len(targets) == 1 else "(per drone)", *cells)
         console = _console()
         console.print(table)
         _print_errors(console, {n: d.error for n, d in diffs.items()})
@@ -100,21 +157,23 @@ def show(profile: str, swarm_spec: SwarmSpec, timeout: float, as_json: bool) -> 
 
 @command.command()
 @_common
-def diff(profile: str, swarm_spec: SwarmSpec, timeout: float, as_json: bool) -> None:
+def diff(profile: str | None, swarm_spec: SwarmSpec, timeout: float, as_json: bool) -> None:
     """What a push would change on each drone (current -> profile value)."""
-    prof = load_or_input_error(profile)
-    diffs = _with_links(swarm_spec, timeout, lambda links: diff_all(links, prof))
+    chosen, diffs = _session(swarm_spec, profile, timeout,
+                             lambda links, c: diff_all(links, c.per_drone))
     in_sync = all(d.in_sync for d in diffs.values())
     if as_json:
-        _emit({"profile": prof.name, "in_sync": in_sync,
-               "drones": {n: d.to_json() for n, d in diffs.items()}})
+        _emit({"profile": chosen.label, "in_sync": in_sync,
+               "drones": {n: {"profile": chosen.per_drone[n].name, **d.to_json()}
+                          for n, d in diffs.items()}})
     else:
         console = _console()
         if in_sync:
+            count = len(chosen.names())
             console.print(f"[green]in sync:[/] all {len(diffs)} drone(s) already hold profile "
-                          f"{prof.name} ({len(prof)} parameters)")
+                          f"{chosen.label} ({count} parameters)")
         else:
-            table = Table(title=f"profile {prof.name}: changes a push would make",
+            table = Table(title=f"profile {chosen.label}: changes a push would make",
                           title_justify="left")
             for column in ("drone", "parameter", "current", "", "profile"):
                 table.add_column(column)
@@ -140,32 +199,34 @@ def diff(profile: str, swarm_spec: SwarmSpec, timeout: float, as_json: bool) -> 
               help="Also store the persistent parameters in each drone's EEPROM.")
 @click.option("--op-timeout", type=click.FloatRange(min=0.05), default=OP_TIMEOUT,
               show_default=True, help="Deadline per parameter read/write/store (s).")
-def push(profile: str, swarm_spec: SwarmSpec, timeout: float, as_json: bool, persist: bool,
-         op_timeout: float) -> None:
+def push(profile: str | None, swarm_spec: SwarmSpec, timeout: float, as_json: bool,
+         persist: bool, op_timeout: float) -> None:
     """Write the profile to every drone, verify, roll a drone back if any write fails."""
-    prof = load_or_input_error(profile)
-    results = _with_links(swarm_spec, timeout,
-                          lambda links: push_all(links, prof, persist=persist,
-                                                 timeout=DRONE_TIMEOUT, op_timeout=op_timeout))
+    chosen, results = _session(
+        swarm_spec, profile, timeout,
+        lambda links, c: push_all(links, c.per_drone, persist=persist, timeout=DRONE_TIMEOUT,
+                                  op_timeout=op_timeout))
     ok = all(r.ok for r in results.values())
     if as_json:
-        _emit({"profile": prof.name, "ok": ok, "persist": persist,
-               "drones": {n: r.to_json() for n, r in results.items()}})
+        _emit({"profile": chosen.label, "ok": ok, "persist": persist,
+               "drones": {n: {"profile": chosen.per_drone[n].name, **r.to_json()}
+                          for n, r in results.items()}})
     else:
-        table = Table(title=f"push {prof.name}", title_justify="left")
-        for column in ("drone", "status", "changed", "persisted", "detail"):
+        table = Table(title=f"push {chosen.label}", title_justify="left")
+        for column in ("drone", "profile", "status", "changed", "persisted", "detail"):
             table.add_column(column)
         for name, r in results.items():
             detail = r.error or "; ".join(f"{k}: {v}" for k, v in r.problems.items())
             if r.rollback_errors:
                 detail += " | " + "; ".join(r.rollback_errors)
             style = _STATUS_STYLE.get(r.status, "")
-            table.add_row(name, f"[{style}]{r.status}[/]", str(len(r.changes)),
-                          str(len(r.persisted)) if persist else "-", escape(detail))
+            table.add_row(name, chosen.per_drone[name].name, f"[{style}]{r.status}[/]",
+                          str(len(r.changes)), str(len(r.persisted)) if persist else "-",
+                          escape(detail))
         _console().print(table)
     if not ok:
         bad = [f"{n} ({r.status})" for n, r in results.items() if not r.ok]
-        raise OperationalError(f"profile {prof.name} not applied on {', '.join(bad)}")
+        raise OperationalError(f"profile {chosen.label} not applied on {', '.join(bad)}")
 
 
 def _print_errors(console: Console, errors: Mapping[str, str | None]) -> None:
