@@ -289,6 +289,7 @@ def test_drones_per_radio_splits_slots_and_broadcasts():
         with pytest.raises(SimLinkError, match="no radio 3"):
             SimDriver().connect("sim://broadcast/3", None, None)
         assert sim.radios[2].broadcast(0x8C, b"\x03\x00") == 1  # drone 4 alone on radio 2
+        assert sim.broadcast(0x8C, b"\x03\x00") == 5  # the handle: every radio
 
 
 # ---- UDP ---------------------------------------------------------------------------------

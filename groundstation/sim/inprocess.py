@@ -91,9 +91,11 @@ class SimHandle:
     def radio(self) -> SimRadio:
         return self.radios[0]
 
-    def broadcast(self, header: int, data: bytes, radio: int = 0) -> int:
-        """Send one packet to every drone of ``radio`` in one slot; returns copies delivered."""
-        return self.hub.broadcast(radio, header, data)
+    def broadcast(self, header: int, data: bytes, radio: int | None = None) -> int:
+        """One packet to every drone of ``radio`` in one slot (None: every radio, one slot
+        each); returns the copies delivered."""
+        radios = range(len(self.radios)) if radio is None else [radio]
+        return sum(self.hub.broadcast(r, header, bytes(data)) for r in radios)
 
     def close(self) -> None:
         """Stop the clock, fail open links, and stop being the current simulator (idempotent)."""
