@@ -192,6 +192,21 @@ class SwarmFlight:
                 self._fail(d, "lost", f"command failed: {exc}")
 
     # -- phases ----------------------------------------------------------------------------
+    def _set_group_masks(self, timeout: float = 3.0) -> None:
+        """Write each drone's ``hlCommander.groupmask`` so the masked start reaches it."""
+        for d in self._active():
+            if d.group_mask:
+                d.scf.cf.param.set_value("hlCommander.groupmask", str(d.group_mask))
+        deadline = time.monotonic() + timeout
+        for d in self._active():
+            while d.group_mask and time.monotonic() < deadline:
+                if int(float(d.scf.cf.param.get_value("hlCommander.groupmask"))) == d.group_mask:
+                    break
+                time.sleep(0.02)
+            else:
+                if d.group_mask:
+                    self._fail(d, "failed", "could not set hlCommander.groupmask")
+
     def _takeoff(self) -> None:
         self._event("arming")
         self._each(lambda d: d.scf.cf.supervisor.send_arming_request(True))
@@ -214,6 +229,8 @@ class SwarmFlight:
         if len(trajectory_ids) != 1:
             raise ValueError(f"drones use different trajectory ids {sorted(trajectory_ids)}")
         header, payload = start_trajectory_packet(trajectory_ids.pop(), group_mask=mask)
+        for outcome in self.report.outcomes.values():
+            outcome.samples.clear()  # setpoints from here on belong to the trajectory
         self._event(f"start (group mask {mask:#04x}, broadcast ×{START_REPEATS})")
         for i in range(START_REPEATS):
             self.broadcaster.send(header, payload)
@@ -261,6 +278,7 @@ class SwarmFlight:
             problems = preflight(self.drones, self.preflight_limits)
             if problems:
                 raise FlightAborted("pre-flight checks failed:\n  " + "\n  ".join(problems))
+        self._set_group_masks()
         try:
             self._takeoff()
             self._synchronised_start()

@@ -243,10 +243,14 @@ def truth_start_time(traj: PiecewisePolynomial, times: np.ndarray, flown: np.nda
     drones, so differences between drones are the start skew.
     """
     start = traj.evaluate(0.0).position[0]
-    moved = np.nonzero(np.linalg.norm(flown - start, axis=1) > threshold)[0]
+    distance = np.linalg.norm(flown - start, axis=1)
+    arrived = np.nonzero(distance < 0.5 * threshold)[0]  # hovering at the start (after takeoff)
+    if arrived.size == 0:
+        return None
+    moved = np.nonzero(distance[arrived[0]:] > threshold)[0]
     if moved.size == 0:
         return None
-    onset = times[moved[0]]
+    onset = times[arrived[0] + moved[0]]
     t_plan = np.arange(0.0, traj.duration, 0.001)
     d_plan = np.linalg.norm(traj.evaluate(t_plan).position - start, axis=1)
     k = int(np.argmax(d_plan > threshold))
