@@ -131,8 +131,7 @@ class GeometricController:
         self._fresh = np.ones(count, dtype=bool)
         self.force = np.zeros((count, 3))
         self.force[:, 2] = model.hover_thrust
-        self.desired_rotation = np.tile(np.eye(3), (count, 1, 1))
-        self._rd_t = self.desired_rotation.copy()
+        self._rd_t = np.tile(np.eye(3), (count, 1, 1))
         self._m = np.zeros((count, 3, 3))
         self._e_r = np.zeros((count, 3))
         self.omega_ref = np.zeros((count, 3))
@@ -170,35 +169,47 @@ class GeometricController:
     def update_position(self, setpoint: np.ndarray, position: np.ndarray,
                         velocity: np.ndarray, dt: float) -> None:
         """setpoint (n, 4, 4): [pos, vel, acc, jerk] x [x, y, z, yaw]."""
-        e = setpoint[:, 0, :3] - position
+        e = setpoint[:, 0, :3] - position  # (5.13)
         ev = setpoint[:, 1, :3] - velocity
-        self.i_error += e * dt
-        np.clip(self.i_error, -self.i_range, self.i_range, out=self.i_error)
-        acc = setpoint[:, 2, :3].copy()
-        acc[:, 2] += self.model.gravity
-        force = self.mass * acc + self.kp * e + self.kd * ev + self.ki * self.i_error
+        i = self.i_error
+        i += e * dt
+        np.minimum(i, self.i_range, out=i)
+        np.maximum(i, -self.i_range, out=i)
+        force = self.kp * e  # (5.14) with the firmware's integral term
+        force += self.kd * ev
+        force += self.ki * i
+        force += self.mass * setpoint[:, 2, :3]
+        force[:, 2] += self.mass[:, 0] * self.model.gravity
         self.force = force
-        norm = np.sqrt(np.einsum("ij,ij->i", force, force))
-        z_d = force / np.maximum(norm, 1e-9)[:, None]
+        fx, fy, fz = force.T.copy()
+        norm = np.sqrt(fx * fx + fy * fy + fz * fz)
+        inv = 1.0 / np.maximum(norm, 1e-9)
+        zx, zy, zz = fx * inv, fy * inv, fz * inv
         yaw = setpoint[:, 0, 3]
-        x_c = np.zeros((self.count, 3))
-        x_c[:, 0] = np.cos(yaw)
-        x_c[:, 1] = np.sin(yaw)
-        y_d = _normalize(_cross(z_d, x_c))
-        x_d = _cross(y_d, z_d)
-        rd = self.desired_rotation
-        rd[:, :, 0] = x_d
-        rd[:, :, 1] = y_d
-        rd[:, :, 2] = z_d
-        jerk = setpoint[:, 3, :3]
-        h = (jerk - np.einsum("ij,ij->i", z_d, jerk)[:, None] * z_d) * (
-            self.mass / np.maximum(norm, 1e-6)[:, None])
+        c, s = np.cos(yaw), np.sin(yaw)
+        # y_d = normalize(z_d x [cos yaw, sin yaw, 0]), x_d = y_d x z_d
+        yx, yy, yz = -zz * s, zz * c, zx * s - zy * c
+        inv_y = 1.0 / np.maximum(np.sqrt(yx * yx + yy * yy + yz * yz), 1e-9)
+        yx *= inv_y
+        yy *= inv_y
+        yz *= inv_y
+        xx, xy, xz = yy * zz - yz * zy, yz * zx - yx * zz, yx * zy - yy * zx
+        rd_t = np.array([[xx, xy, xz], [yx, yy, yz], [zx, zy, zz]])  # (3 axes, 3, n)
+        self._rd_t = np.ascontiguousarray(rd_t.transpose(2, 0, 1))  # R_d^T per drone
+        # feed-forward rates: h = m (j - (z.j) z) / |F|; as z_d is orthogonal to x_d, y_d,
+        # h . y_d = m (j . y_d) / |F| and h . x_d = m (j . x_d) / |F|
+        jx, jy, jz = setpoint[:, 3, :3].T
+        scale = self.mass[:, 0] * inv
         om = self.omega_ref
-        om[:, 0] = -np.einsum("ij,ij->i", h, y_d)
-        om[:, 1] = np.einsum("ij,ij->i", h, x_d)
-        om[:, 2] = setpoint[:, 1, 3] * z_d[:, 2]
+        om[:, 0] = -(jx * yx + jy * yy + jz * yz) * scale
+        om[:, 1] = (jx * xx + jy * xy + jz * xz) * scale
+        om[:, 2] = setpoint[:, 1, 3] * zz
         self._has_feed_forward = bool(om.any())
-        self._rd_t = rd.transpose(0, 2, 1).copy()
+
+    @property
+    def desired_rotation(self) -> np.ndarray:
+        """R_d (n, 3, 3): columns x_d, y_d, z_d."""
+        return self._rd_t.transpose(0, 2, 1)
 
     def update_attitude(self, rotation: np.ndarray, gyro: np.ndarray, dt: float
                         ) -> tuple[np.ndarray, np.ndarray]:

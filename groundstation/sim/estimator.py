@@ -9,9 +9,10 @@ symmetry and bounded covariance (Algorithm 2).  Measurements come from
 the last `EXTPOS_TIMEOUT` s, from a built-in motion-capture source (truth plus
 `MOCAP_NOISE` m white noise) at the estimator rate.
 
-Attitude is not filtered: the estimate is the true attitude perturbed by a
-small random rotation (`ATTITUDE_NOISE` rad per axis, redrawn at 100 Hz), and
-its variances ``kalman.varD0..2`` are reported as that noise's variance (they
+Attitude is not filtered: the logged estimate is the true attitude perturbed
+by a small random rotation (`ATTITUDE_NOISE` rad per axis, redrawn at 100 Hz);
+the controllers use the true attitude (<= 1 ms old) and the noisy gyro.  The
+variances ``kalman.varD0..2`` are reported as that noise's variance (they
 start at the firmware's initial 0.01^2 after a reset and relax to it).
 """
 
@@ -19,10 +20,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from groundstation.sim.dynamics import quat_to_rotation
-
 EXTPOS_TIMEOUT = 0.1  # s
 MOCAP_NOISE = 1e-3  # m
+MOCAP_VARIANCE = MOCAP_NOISE**2
 ATTITUDE_NOISE = 1e-3  # rad
 ACC_NOISE = 0.05  # m/s^2 white, per sample
 ACC_BIAS = 0.02  # m/s^2, per-drone constant bias (std)
@@ -75,8 +75,9 @@ class PositionEstimator:
         self.p01 = np.zeros((count, 3))
         self.p11 = np.zeros((count, 3))
         self.att_var = np.zeros((count, 3))
-        self.attitude_offset = np.tile(np.eye(3), (count, 1, 1))
         self.attitude_offset_quat = np.tile([1.0, 0.0, 0.0, 0.0], (count, 1))
+        self._updates = 0
+        self._offset_time = -1
         self.ext_position = np.zeros((count, 3))
         self.ext_time = np.full(count, -np.inf)
         self.ext_fresh = np.zeros(count, dtype=bool)
@@ -96,58 +97,77 @@ class PositionEstimator:
         self.ext_time[index] = time
         self.ext_fresh[index] = True
 
-    def attitude_rotation(self, true_rotation: np.ndarray) -> np.ndarray:
-        """Estimated R_BG: the truth times the current small error rotation."""
-        return np.matmul(true_rotation, self.attitude_offset)
-
     def update(self, time: float, dt: float, true_position: np.ndarray,
-               rotation_est: np.ndarray, acc_body: np.ndarray, proc_noise: np.ndarray,
+               rotation: np.ndarray, acc_body: np.ndarray, proc_noise: np.ndarray,
                ext_std: np.ndarray) -> None:
         """One predict + correct cycle at the estimator rate (s, s, world m, ...)."""
         # prediction: x+ = A x + B u (6.21), P+ = A P A^T + Q
-        acc = np.einsum("nij,nj->ni", rotation_est, acc_body)
+        acc = np.einsum("nij,nj->ni", rotation, acc_body)
         acc[:, 2] -= self.gravity
         self.acceleration = acc
-        self.position += self.velocity * dt + 0.5 * dt * dt * acc
+        self.position += self.velocity * dt
+        self.position += (0.5 * dt * dt) * acc
         self.velocity += acc * dt
         q = proc_noise * proc_noise  # (n, 3) acceleration noise variance
-        self.p00 += dt * (2.0 * self.p01 + dt * self.p11) + q * (0.25 * dt**4)
-        self.p01 += dt * self.p11 + q * (0.5 * dt**3)
-        self.p11 += q * (dt * dt)
+        p00, p01, p11 = self.p00, self.p01, self.p11
+        p00 += (2.0 * dt) * p01
+        p00 += (dt * dt) * p11
+        p00 += q * (0.25 * dt**4)
+        p01 += dt * p11
+        p01 += q * (0.5 * dt**3)
+        p11 += q * (dt * dt)
         # correction with one position measurement per axis (scalar updates)
-        use_ext = (time - self.ext_time) < EXTPOS_TIMEOUT
-        mocap = true_position + self.rng.normal(0.0, MOCAP_NOISE, (self.count, 3))
-        z = np.where((use_ext & self.ext_fresh)[:, None], self.ext_position, mocap)
-        have = self.ext_fresh | ~use_ext
-        self.ext_fresh[:] = False
-        r = np.where(use_ext, ext_std * ext_std, MOCAP_NOISE**2 + 1e-8)[:, None]
-        r = np.where(have[:, None], r, np.inf)
-        self._correct(z, r)
-        # attitude: small random error rotation
-        self._draw_attitude_offset()
+        z = self.rng.standard_normal((self.count, 3))
+        z *= MOCAP_NOISE
+        z += true_position
+        if self.ext_time.max() > time - EXTPOS_TIMEOUT:
+            recent = (time - self.ext_time) < EXTPOS_TIMEOUT
+            fresh = (recent & self.ext_fresh)[:, None]
+            z = np.where(fresh, self.ext_position, z)
+            r = np.where(recent, ext_std * ext_std, MOCAP_VARIANCE)[:, None]
+            r = np.where(fresh | ~recent[:, None], r, np.inf)  # recent but no new sample
+            self.ext_fresh[:] = False
+            self._correct(z, np.broadcast_to(r, z.shape))
+        else:
+            self._correct(z, MOCAP_VARIANCE)
         self.att_var += 0.1 * (ATTITUDE_NOISE**2 - self.att_var)
+        self._updates += 1
 
-    def _correct(self, z: np.ndarray, r: np.ndarray) -> None:
-        """Scalar Joseph-form update with H = [1, 0] for every drone and axis."""
-        s = self.p00 + r
-        k0 = np.where(np.isfinite(s), self.p00 / s, 0.0)
-        k1 = np.where(np.isfinite(s), self.p01 / s, 0.0)
+    def _correct(self, z: np.ndarray, r) -> None:
+        """Scalar Joseph-form update with H = [1, 0] for every drone and axis (Algorithm 2)."""
+        p00, p01, p11 = self.p00, self.p01, self.p11
+        finite = not isinstance(r, np.ndarray) or bool(np.isfinite(r).all())
+        if not finite:
+            skip = ~np.isfinite(r)
+            r = np.where(skip, 1.0, r)
+        s = p00 + r
+        k0 = p00 / s
+        k1 = p01 / s
+        if not finite:
+            k0[skip] = 0.0
+            k1[skip] = 0.0
+            r = np.where(skip, 0.0, r)
         innovation = z - self.position
         self.position += k0 * innovation
         self.velocity += k1 * innovation
-        r_fin = np.where(np.isfinite(r), r, 0.0)
         a, c = 1.0 - k0, -k1
-        p00, p01, p11 = self.p00, self.p01, self.p11
-        n00 = a * a * p00 + r_fin * k0 * k0
-        n01 = a * (c * p00 + p01) + r_fin * k0 * k1
-        n11 = c * c * p00 + 2.0 * c * p01 + p11 + r_fin * k1 * k1
-        np.clip(n00, MIN_COVARIANCE, MAX_COVARIANCE, out=self.p00)
-        np.clip(n11, MIN_COVARIANCE, MAX_COVARIANCE, out=self.p11)
-        np.clip(n01, -MAX_COVARIANCE, MAX_COVARIANCE, out=self.p01)
+        rk0 = r * k0
+        n00 = a * a * p00 + rk0 * k0
+        n01 = a * (c * p00 + p01) + rk0 * k1
+        n11 = c * c * p00 + 2.0 * c * p01 + p11 + r * k1 * k1
+        np.maximum(np.minimum(n00, MAX_COVARIANCE, out=n00), MIN_COVARIANCE, out=self.p00)
+        np.maximum(np.minimum(n11, MAX_COVARIANCE, out=n11), MIN_COVARIANCE, out=self.p11)
+        np.maximum(np.minimum(n01, MAX_COVARIANCE, out=n01), -MAX_COVARIANCE, out=self.p01)
+
+    def estimated_quaternion_offset(self) -> np.ndarray:
+        """Small random error rotation of the attitude estimate (count, 4), drawn on demand."""
+        if self._offset_time != self._updates:
+            self._draw_attitude_offset()
+            self._offset_time = self._updates
+        return self.attitude_offset_quat
 
     def _draw_attitude_offset(self) -> None:
         v = self.rng.normal(0.0, ATTITUDE_NOISE / 2.0, (self.count, 3))
         q = np.concatenate([np.ones((self.count, 1)), v], axis=1)
         q /= np.linalg.norm(q, axis=1, keepdims=True)
         self.attitude_offset_quat = q
-        self.attitude_offset = quat_to_rotation(q)

@@ -115,6 +115,7 @@ class SimSwarm:
         self._gyro_noise = np.zeros((0, count, 3))
         self._gyro_k = 0
         self._update_controller_selection()
+        self._load_process_noise()
         self._logs = self._log_table()
 
     # ------------------------------------------------------------------ truth
@@ -175,9 +176,8 @@ class SimSwarm:
         rot = self.bodies.rotation()
         acc_body = self.imu.sample_acc(rot, self.bodies.acceleration)
         est = self.estimator
-        proc = np.stack([p["kalman.pNAcc_xy"], p["kalman.pNAcc_xy"], p["kalman.pNAcc_z"]], axis=1)
-        est.update(t, dt, self.bodies.state[:, 0:3], est.attitude_rotation(rot), acc_body,
-                   proc, p["locSrv.extPosStdDev"])
+        est.update(t, dt, self.bodies.position, rot, acc_body, self._proc_noise,
+                   p["locSrv.extPosStdDev"])
         setpoint = self.planner.evaluate(t)
         for ctrl, _mask in self._controllers:
             ctrl.update_position(setpoint, est.position, est.velocity, dt)
@@ -261,15 +261,22 @@ class SimSwarm:
             self.mellinger.load_gains()
         elif group in ("posCtlPid", "velCtlPid", "pid_attitude", "pid_rate"):
             self.pid.load_gains()
+        elif group == "kalman":
+            self._load_process_noise()
+            if name == "kalman.resetEstimation" and value != 0:
+                self.reset_estimation(index)
+                self.params[name][index] = 0.0
         elif name == "stabilizer.controller":
             self.mellinger.reset(self._index_mask(index))
             self.pid.reset(self._index_mask(index))
             self._update_controller_selection()
         elif name == "stabilizer.stop" and value != 0:
             self.emergency_stop(index)
-        elif name == "kalman.resetEstimation" and value != 0:
-            self.reset_estimation(index)
-            self.params[name][index] = 0.0
+
+    def _load_process_noise(self) -> None:
+        p = self.params
+        self._proc_noise = np.stack([p["kalman.pNAcc_xy"], p["kalman.pNAcc_xy"],
+                                     p["kalman.pNAcc_z"]], axis=1)
 
     def _index_mask(self, index: int) -> np.ndarray:
         mask = np.zeros(self.count, dtype=bool)
@@ -303,7 +310,7 @@ class SimSwarm:
 
     def estimated_quaternion(self) -> np.ndarray:
         """(count, 4) w, x, y, z: truth composed with the estimator's attitude error."""
-        return quat_multiply(self.truth_quaternion, self.estimator.attitude_offset_quat)
+        return quat_multiply(self.truth_quaternion, self.estimator.estimated_quaternion_offset())
 
     def supervisor_info(self) -> np.ndarray:
         bits = SUPERVISOR_INFO_BITS
@@ -531,6 +538,7 @@ class SimSwarm:
         self.mellinger.load_gains()
         self.pid.load_gains()
         self._update_controller_selection()
+        self._load_process_noise()
         self.locked[index] = self.crashed[index] = False
         self.armed[index] = not self.require_arming
         self.planner.stop(index, np.array([*self.truth_position[index], 0.0]))
