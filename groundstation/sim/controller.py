@@ -50,20 +50,6 @@ def torque_units(model: VehicleModel = CRAZYFLIE_2) -> np.ndarray:
     return np.array([rp, rp, yaw])
 
 
-def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Row-wise a x b for (n, 3) arrays (cheaper than np.cross on small arrays)."""
-    return a[:, _I1] * b[:, _I2] - a[:, _I2] * b[:, _I1]
-
-
-_I1 = [1, 2, 0]
-_I2 = [2, 0, 1]
-
-
-def _normalize(v: np.ndarray) -> np.ndarray:
-    norm = np.sqrt(np.einsum("ij,ij->i", v, v))
-    return v / np.maximum(norm, 1e-9)[:, None]
-
-
 class Mixer:
     """Thrust/torque -> rotor speed commands with the saturations of thesis 5.1.
 
