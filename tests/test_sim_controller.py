@@ -264,3 +264,24 @@ def test_battery_sags_under_load_and_discharges():
     assert swarm.battery.soc[0] < swarm.battery.soc[1]
     assert swarm.get("pm.state").tolist() == [0, 0]
     assert swarm.get("pm.batteryLevel")[1] >= swarm.get("pm.batteryLevel")[0]
+
+
+def test_vectorised_planner_matches_the_polynomial():
+    from groundstation.sim.planner import TRAJECTORY, SwarmPlanner
+
+    rng = np.random.default_rng(7)
+    trajs = [PiecewisePolynomial(rng.uniform(0.3, 1.0, 4), rng.normal(size=(4, 4, 8)))
+             for _ in range(3)]
+    planner = SwarmPlanner(3, np.zeros((3, 3)))
+    starts = [0.0, 0.25, 0.6]
+    for i, (traj, t0) in enumerate(zip(trajs, starts, strict=True)):
+        planner.start(i, traj, t0, TRAJECTORY)
+    for t in np.arange(0.6, 5.0, 0.01):
+        setpoint = planner.evaluate(t)
+        for i, (traj, t0) in enumerate(zip(trajs, starts, strict=True)):
+            if t - t0 <= traj.duration:
+                expected = traj.evaluate(t - t0).derivatives[:4, 0, :]
+                np.testing.assert_allclose(setpoint[i], expected, rtol=1e-9, atol=1e-9)
+            else:  # finished: hold the end point, zero rates
+                np.testing.assert_allclose(setpoint[i, 0], traj.end_points()[-1], atol=1e-9)
+                np.testing.assert_allclose(setpoint[i, 1:], 0.0, atol=1e-12)

@@ -61,7 +61,9 @@ class Mixer:
     """
 
     def __init__(self, model: VehicleModel = CRAZYFLIE_2, epsilon: float = 0.05):
-        self.inverse_t = model.inverse_mixer().T.copy()
+        inverse_t = model.inverse_mixer().T  # [T, tau] @ inverse_t = Omega^2
+        self._inverse_thrust = inverse_t[0].copy()
+        self._inverse_torque = inverse_t[1:].copy()
         self.t_plus = (1.0 - epsilon) * model.max_thrust
         self.t_minus = model.hover_thrust
         self.omega_sq_max = model.rotor_speed_max**2
@@ -75,18 +77,13 @@ class Mixer:
                              self.t_minus + (self.t_plus - self.t_minus) * sin_sq)
         else:
             t_max = self.t_plus
-        n = thrust.shape[0]
-        wrench = np.empty((n, 4))
-        np.minimum(thrust, t_max, out=wrench[:, 0])
-        np.maximum(wrench[:, 0], 0.0, out=wrench[:, 0])
-        wrench[:, 1:] = torque
-        omega_sq = np.dot(wrench, self.inverse_t)
-        excess = omega_sq.max(axis=1)
-        if excess.max() > self.omega_sq_max:
-            excess -= self.omega_sq_max
-            np.maximum(excess, 0.0, out=excess)
-            omega_sq -= excess[:, None]
-        np.minimum(omega_sq, self.omega_sq_max, out=omega_sq)
+        thrust = np.maximum(np.minimum(thrust, t_max), 0.0)
+        omega_sq = np.dot(torque, self._inverse_torque)  # (2.11)
+        omega_sq += thrust[:, None] * self._inverse_thrust
+        if omega_sq.max() > self.omega_sq_max:  # keep the torques, give up thrust
+            excess = omega_sq.max(axis=1) - self.omega_sq_max
+            omega_sq -= np.maximum(excess, 0.0)[:, None]
+            np.minimum(omega_sq, self.omega_sq_max, out=omega_sq)
         np.maximum(omega_sq, self.omega_sq_min, out=omega_sq)
         return np.sqrt(omega_sq, out=omega_sq)
 

@@ -9,7 +9,8 @@ Every drone runs, at firmware-like rates and vectorised over the swarm:
   and the saturating mixer (thesis 5.1);
 - 100 Hz: the high-level planner (`planner.SwarmPlanner`), the estimator
   (`estimator.PositionEstimator`), the position part of the controller,
-  the battery and the supervisor (arming, emergency stop, crash and tumble detection).
+  and the supervisor (arming, emergency stop, crash and tumble detection);
+- 10 Hz: the battery (`battery.Batteries`).
 
 `step(duration)` advances in fixed 1 ms steps (a remainder carries over), so
 Python work per step is a fixed handful of numpy calls whatever the swarm size.
@@ -46,6 +47,7 @@ from trajectories.polynomial import PiecewisePolynomial
 DT = 0.001  # s, physics step
 CONTROL_DIVIDER = 2  # 500 Hz attitude control
 SLOW_DIVIDER = 10  # 100 Hz planner, estimator, position control, supervisor
+BATTERY_DIVIDER = 100  # 10 Hz battery model
 CRASH_SPEED = 1.5  # m/s, vertical speed at floor contact counted as a crash
 TUMBLE_TIME = 0.5  # s upside down before the supervisor locks the drone
 GRID_SPACING = 0.5  # m, default initial layout
@@ -181,7 +183,9 @@ class SimSwarm:
         setpoint = self.planner.evaluate(t)
         for ctrl, _mask in self._controllers:
             ctrl.update_position(setpoint, est.position, est.velocity, dt)
-        self.battery.update(self._thrust / self.model.hover_thrust, dt, p["pm.lowVoltage"])
+        if self._tick % BATTERY_DIVIDER == 0:
+            self.battery.update(self._thrust / self.model.hover_thrust, DT * BATTERY_DIVIDER,
+                                p["pm.lowVoltage"])
         self._supervise(rot, dt)
 
     def _attitude_update(self) -> None:
