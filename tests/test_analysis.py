@@ -7,8 +7,11 @@ import json
 import numpy as np
 import pytest
 from click.testing import CliRunner
+from hypothesis import given
+from hypothesis import strategies as st
 from mcap.reader import make_reader
 
+from groundstation.analysis.columns import decode_fields, encode_flat
 from groundstation.analysis.summary import SATURATION_FRACTION, e_p, normalise, summary
 from groundstation.cli import main
 from groundstation.telemetry.synthetic import synthetic_flight
@@ -40,15 +43,15 @@ def test_tracking_numbers_match_the_recorded_arrays(recorded):
         row = doc["drones"][d.name]
         sel, log_ns = _window(d, events)
         err = np.linalg.norm(d.setpoint[sel] - d.estimate[sel], axis=1)
-        assert row["rmse"] == pytest.approx(np.sqrt(np.mean(err ** 2)), rel=1e-9)
-        assert row["max_error"] == pytest.approx(err.max(), rel=1e-9)
+        assert row["rmse"] == pytest.approx(np.sqrt(np.mean(err ** 2)), rel=1e-8)
+        assert row["max_error"] == pytest.approx(err.max(), rel=1e-8)
         t = log_ns[sel] / 1e9
         e1[d.name] = np.sum((err[1:] + err[:-1]) / 2 * np.diff(t))  # (4.5), p = 1
-        assert row["e1"] == pytest.approx(e1[d.name], rel=1e-9)
+        assert row["e1"] == pytest.approx(e1[d.name], rel=1e-8)
         true_err = np.linalg.norm(d.setpoint[sel] - d.truth[sel], axis=1)
-        assert row["truth_rmse"] == pytest.approx(np.sqrt(np.mean(true_err ** 2)), rel=1e-9)
+        assert row["truth_rmse"] == pytest.approx(np.sqrt(np.mean(true_err ** 2)), rel=1e-8)
         est_err = np.linalg.norm(d.estimate - d.truth, axis=1)
-        assert row["estimate_rmse"] == pytest.approx(np.sqrt(np.mean(est_err ** 2)), rel=1e-9)
+        assert row["estimate_rmse"] == pytest.approx(np.sqrt(np.mean(est_err ** 2)), rel=1e-8)
     best = min(e1.values())
     for d in drones:  # (4.6): relative to the best drone
         assert doc["drones"][d.name]["e1_relative"] == pytest.approx(e1[d.name] / best)
@@ -102,3 +105,24 @@ def test_cli_summary_json_and_plot(recorded, tmp_path):
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and png.stat().st_size > 50_000
     missing = runner.invoke(main, ["log", "summary", str(tmp_path / "nope.mcap")])
     assert missing.exit_code == 2
+
+
+floats = st.floats(allow_nan=False, allow_infinity=False, width=64)
+
+
+@given(st.lists(st.tuples(floats, floats, st.integers(-5, 5)), min_size=1, max_size=30),
+       st.booleans())
+def test_fixed_width_columns_decode_exactly_like_json(values, with_int):
+    msgs = [{"t": a, "x": b, **({"n": n} if with_int else {})} for a, b, n in values]
+    payloads = [encode_flat(m) for m in msgs]
+    expected = [json.loads(p) for p in payloads]
+    data = np.frombuffer(b"".join(payloads), dtype=np.uint8)
+    starts = np.cumsum([0] + [len(p) for p in payloads[:-1]])
+    lengths = np.array([len(p) for p in payloads])
+    for length in np.unique(lengths):
+        sel = np.flatnonzero(lengths == length)
+        cols = decode_fields(data, starts[sel], int(length), None)
+        for key in expected[0]:
+            got = cols[key]
+            want = np.array([float(expected[i][key]) for i in sel])
+            np.testing.assert_array_equal(got, want)

@@ -39,15 +39,19 @@ def _all_messages(path):
 def test_csv_round_trips_the_recorded_values(recorded, tmp_path):
     path, drones = recorded
     names = export_csv(str(path), str(tmp_path))
+    messages = {d.name: [json.loads(data) for topic, _t, data in _all_messages(path)[1]
+                         if topic == f"/{d.name}/state"] for d in drones}
     assert {"cf1_state.csv", "cf2_truth.csv", "cf1_tf.csv", "events.csv", "cf2_plan.csv"} <= set(
         names)
     for d in drones:
         with open(tmp_path / f"{d.name}_state.csv") as f:
             rows = list(csv.DictReader(f))
         est = np.array([[float(r[a]) for a in "xyz"] for r in rows])
-        np.testing.assert_array_equal(est, d.estimate)  # exact: floats written with repr
+        stored = np.array([[m[a] for a in "xyz"] for m in messages[d.name]])
+        np.testing.assert_array_equal(est, stored)  # exactly what the log holds
+        np.testing.assert_allclose(est, d.estimate, rtol=1e-11, atol=1e-15)  # 12 digits
         sp = np.array([[float(r["s" + a]) for a in "xyz"] for r in rows])
-        np.testing.assert_array_equal(sp, d.setpoint)
+        np.testing.assert_allclose(sp, d.setpoint, rtol=1e-11, atol=1e-15)
         assert [int(r["log_time_ns"]) for r in rows] == [int(t) * 1_000_000 for t in d.time_ms]
         with open(tmp_path / f"{d.name}_tf.csv") as f:
             tf = list(csv.DictReader(f))

@@ -60,7 +60,7 @@ def test_state_and_tf_carry_the_recorded_values_and_times(flight):
              for _s, c, m in messages if c.topic == f"/{d.name}/state"]
     assert len(state) == len(d.time_ms)
     xs = np.array([s[2]["x"] for s in state])
-    np.testing.assert_allclose(xs, d.estimate[:, 0], atol=1e-12)
+    np.testing.assert_allclose(xs, d.estimate[:, 0], rtol=1e-11, atol=1e-15)  # 12 digits
     t = np.array([s[2]["t"] for s in state])
     assert np.all(np.diff(t) > 0), "drone time unwrapped across the 24-bit wrap"
     assert t[-1] * 1000 > WRAP_MS
@@ -104,9 +104,9 @@ def test_producers_never_wait_for_the_writer(tmp_path):
     gate = threading.Event()
     original = rec._emit
 
-    def slow_emit(*args):
+    def slow_emit(*args, **kwargs):
         gate.wait(10)
-        original(*args)
+        original(*args, **kwargs)
 
     rec._emit = slow_emit  # the writer thread now blocks on its first message
     for k in range(2000):  # would deadlock here if record_state waited for the writer

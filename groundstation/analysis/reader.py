@@ -1,9 +1,10 @@
 """Read a flight.mcap back into per-topic numpy columns.
 
-Chunks are decompressed and their message records walked directly (faster than decoding every
-message through the generic reader); all JSON messages of a topic are then decoded in one
-``json.loads`` call.  Files without a summary section (cut short) are read sequentially up to the
-last complete record; ``cf log recover`` rewrites them properly.
+Indexed files: each chunk is decompressed once, the messages of the wanted channels are located
+through the chunk's message index (vectorised, no per-record Python loop) and the flat numeric
+topics are decoded column-wise (:mod:`groundstation.analysis.columns`); nested topics (plan,
+events, tf) are decoded with ``json``.  Files without a summary section (cut short) are read
+sequentially up to the last complete record; ``cf log recover`` rewrites them properly.
 """
 
 from __future__ import annotations
@@ -20,45 +21,73 @@ from mcap.reader import make_reader
 from mcap.records import Channel, Chunk, Message, Schema
 from mcap.stream_reader import StreamReader
 
+from groundstation.analysis import columns as colmod
 from groundstation.telemetry import topics as topic_names
 
-_OP_MESSAGE = 0x05
-_OP_CHANNEL = 0x04
-_OP_SCHEMA = 0x03
-_MSG_HEAD = struct.Struct("<HIQQ")
+COLUMN_SCHEMAS = {"cf.State", "cf.Truth", "cf.Battery", "cf.Estimator", "cf.Motors", "cf.Link"}
+_MSG_HEADER = 9 + 22  # opcode, length; channel, sequence, log time, publish time
 
 
 @dataclass
 class TopicData:
-    """All messages of one topic: ``log_time`` (ns), decoded ``messages`` (dicts)."""
+    """All messages of one topic, time-ordered: ``log_time``/``publish_time`` (ns), and either
+    decoded ``messages`` or float ``columns`` (flat numeric topics); each is derived from the
+    other on demand."""
 
     topic: str
     schema: str
     log_time: np.ndarray
     publish_time: np.ndarray
-    messages: list[dict]
+    _messages: list[dict] | None = None
     _columns: dict[str, np.ndarray] = field(default_factory=dict, repr=False)
 
     def __len__(self) -> int:
-        return len(self.messages)
+        return len(self.log_time)
+
+    @property
+    def messages(self) -> list[dict]:
+        if self._messages is None:
+            keys = list(self._columns)
+            cols = [self._columns[k] for k in keys]
+            self._messages = [
+                {k: _py(c[i]) for k, c in zip(keys, cols, strict=True) if c[i] == c[i]}
+                for i in range(len(self))]
+        return self._messages
 
     def column(self, name: str) -> np.ndarray:
         """Float column ``name`` (NaN where a message lacks it)."""
         if name not in self._columns:
+            if self._messages is None:
+                return np.full(len(self), np.nan)
             nan = float("nan")
             self._columns[name] = np.fromiter(
-                (m.get(name, nan) for m in self.messages), dtype=float, count=len(self.messages))
+                (_num(m.get(name, nan)) for m in self._messages), dtype=float, count=len(self))
         return self._columns[name]
 
     def has(self, name: str) -> bool:
-        return any(name in m for m in self.messages[:50]) or (
-            bool(self.messages) and name in self.messages[-1])
+        if self._messages is None:
+            return name in self._columns and bool(np.isfinite(self._columns[name]).any())
+        return any(name in m for m in self._messages[:50]) or (
+            bool(self._messages) and name in self._messages[-1])
 
     def fields(self) -> list[str]:
+        if self._messages is None:
+            return list(self._columns)
         keys: dict[str, None] = {}
-        for m in self.messages[:: max(1, len(self.messages) // 50)]:
+        for m in self._messages[:: max(1, len(self._messages) // 50)]:
             keys.update(dict.fromkeys(m))
         return list(keys)
+
+
+def _num(value) -> float:
+    try:
+        return float(value)
+    except (TypeError, ValueError):
+        return float("nan")
+
+
+def _py(value: float):
+    return int(value) if value.is_integer() and abs(value) < 2**53 else float(value)
 
 
 @dataclass
@@ -84,21 +113,146 @@ class Flight:
         return min(starts) if starts else 0
 
 
-def _walk_chunk(data: bytes, wanted: set[int], out: dict[int, list]) -> None:
-    pos, end = 0, len(data)
-    unpack = _MSG_HEAD.unpack_from
-    while pos + 9 <= end:
-        op = data[pos]
-        length = int.from_bytes(data[pos + 1:pos + 9], "little")
-        body = pos + 9
-        if body + length > end:
-            return
-        if op == _OP_MESSAGE:
-            cid, _seq, log_t, pub_t = unpack(data, body)
-            if cid in wanted:
-                out[cid].append((log_t, pub_t, data[body + 22:body + length]))
-        pos = body + length
+# ---------------------------------------------------------------- indexed (fast) path
 
+class _Collector:
+    """Gathers the wanted messages chunk by chunk: for columnar channels, byte rows grouped by
+    (schema, message length) so that all drones' state messages decode in one vectorised call;
+    for the others, payloads for ``json``."""
+
+    def __init__(self, columnar: dict[int, int | None], fields: set[str] | None = None) -> None:
+        self.columnar = columnar  # channel id -> schema id (columnar) or None (json)
+        self.fields = fields  # columns to decode (None: all)
+        self.values: dict[int, dict[str, list[tuple[np.ndarray, np.ndarray]]]] = {
+            cid: {} for cid in columnar}
+        self.log_time: dict[int, list[np.ndarray]] = {cid: [] for cid in columnar}
+        self.publish_time: dict[int, list[np.ndarray]] = {cid: [] for cid in columnar}
+        self.count = dict.fromkeys(columnar, 0)
+        self.payloads: dict[int, list[bytes]] = {cid: [] for cid in columnar}
+
+    def add_chunk(self, raw: bytes, entries: dict[int, np.ndarray]) -> None:
+        data = np.frombuffer(raw, dtype=np.uint8)
+        cids = list(entries)
+        offsets = np.concatenate([entries[c][:, 1] for c in cids]).astype(np.int64)
+        sizes = [len(entries[c]) for c in cids]
+        heads = colmod.gather(data, offsets, _MSG_HEADER)  # opcode, length, message header
+        lengths = heads[:, 1:9].copy().view("<u8").ravel().astype(np.int64) - 22
+        pubs = heads[:, 23:31].copy().view("<u8").ravel().astype(np.int64)
+        cid_of = np.repeat(np.array(cids, dtype=np.int64), sizes)
+        idx_of = np.concatenate([self.count[c] + np.arange(n) for c, n in zip(cids, sizes,
+                                                                              strict=True)])
+        pos = 0
+        for cid, n in zip(cids, sizes, strict=True):
+            self.log_time[cid].append(entries[cid][:, 0].astype(np.int64))
+            self.publish_time[cid].append(pubs[pos:pos + n])
+            if self.columnar[cid] is None:
+                self.payloads[cid].extend(
+                    raw[o + _MSG_HEADER:o + _MSG_HEADER + ln] for o, ln in
+                    zip(offsets[pos:pos + n].tolist(), lengths[pos:pos + n].tolist(),
+                        strict=True))
+            self.count[cid] += n
+            pos += n
+        schema_of = np.array([-1 if self.columnar[c] is None else self.columnar[c]
+                              for c in cids], dtype=np.int64)
+        keys = np.repeat(schema_of, sizes) * (1 << 32) + lengths
+        for key in np.unique(keys[keys >= 0]).tolist():
+            sel = np.flatnonzero(keys == key)
+            values = colmod.decode_fields(data, offsets[sel] + _MSG_HEADER, key & 0xFFFFFFFF,
+                                          self.fields)
+            names = list(values)
+            owners = cid_of[sel]
+            for cid in np.unique(owners).tolist():
+                mine = np.flatnonzero(owners == cid)
+                numbers = idx_of[sel][mine]
+                store = self.values[cid]
+                for k in names:
+                    store.setdefault(k, []).append((numbers, values[k][mine]))
+
+    def topics(self, channels, schema_names: dict[int, str]) -> dict[str, TopicData]:
+        out = {}
+        for cid in self.columnar:
+            topic, schema = channels[cid].topic, schema_names.get(cid, "")
+            if not self.count[cid]:
+                empty = np.zeros(0, dtype=np.int64)
+                out[topic] = TopicData(topic, schema, empty, empty, [])
+                continue
+            log_time = np.concatenate(self.log_time[cid])
+            pub = np.concatenate(self.publish_time[cid])
+            order = np.argsort(log_time, kind="stable")
+            if self.columnar[cid] is None:
+                messages = json.loads(b"[" + b",".join(self.payloads[cid]) + b"]")
+                out[topic] = TopicData(topic, schema, log_time[order], pub[order],
+                                       [messages[i] for i in order.tolist()])
+                continue
+            columns = {}
+            for key, pieces in self.values[cid].items():
+                column = np.full(self.count[cid], np.nan)
+                for numbers, values in pieces:
+                    column[numbers] = values
+                columns[key] = column[order]
+            out[topic] = TopicData(topic, schema, log_time[order], pub[order], None, columns)
+        return out
+
+
+def _gather_u64(data: np.ndarray, offsets: np.ndarray) -> np.ndarray:
+    return colmod.gather(data, offsets, 8).copy().view("<u8").ravel()
+
+
+def _index_entries(stream, offset: int) -> np.ndarray:
+    """(n, 2) [log_time, record offset] of the MessageIndex record at ``offset``."""
+    stream.seek(offset)
+    head = stream.read(15)
+    (records_len,) = struct.unpack_from("<I", head, 11)
+    return np.frombuffer(stream.read(records_len), dtype="<u8").reshape(-1, 2)
+
+
+_BATCH_BYTES = 8 << 20  # decompressed chunks are processed together, up to this size
+
+
+def _read_indexed(stream, summary, collector: _Collector) -> None:
+    decompressor = zstandard.ZstdDecompressor()
+    raws: list[bytes] = []
+    batch: dict[int, list[np.ndarray]] = {}
+    size = 0
+
+    def flush() -> None:
+        nonlocal size
+        if raws:
+            collector.add_chunk(b"".join(raws), {c: np.concatenate(e) for c, e in batch.items()})
+        raws.clear()
+        batch.clear()
+        size = 0
+
+    for index in summary.chunk_indexes:
+        channels = [cid for cid in index.message_index_offsets if cid in collector.columnar]
+        if not channels:
+            continue
+        entries = {cid: _index_entries(stream, index.message_index_offsets[cid])
+                   for cid in channels}
+        stream.seek(index.chunk_start_offset)
+        chunk = next(iter(StreamReader(stream, skip_magic=True, emit_chunks=True).records))
+        raw = _decompress(chunk, decompressor)
+        for cid, e in entries.items():
+            if len(e):
+                batch.setdefault(cid, []).append(e + np.array([0, size], dtype="<u8"))
+        raws.append(raw)
+        size += len(raw)
+        if size >= _BATCH_BYTES:
+            flush()
+    flush()
+
+
+def _decompress(chunk, decompressor) -> bytes:
+    if not isinstance(chunk, Chunk):
+        raise McapError("expected a chunk at the indexed offset")
+    if chunk.compression == "zstd":
+        return decompressor.decompress(chunk.data, max_output_size=chunk.uncompressed_size)
+    if chunk.compression == "":
+        return chunk.data
+    raise McapError(f"unsupported chunk compression {chunk.compression!r}")
+
+
+# ---------------------------------------------------------------- sequential (tolerant) path
 
 def _records_tolerant(stream) -> Iterator:
     """StreamReader records, stopping quietly at a truncated tail."""
@@ -108,67 +262,60 @@ def _records_tolerant(stream) -> Iterator:
         return
 
 
-def _collect(path: str, wanted_topics: set[str] | None):
-    """(channels {id: Channel}, schemas {id: Schema}, raw {id: [(log, pub, data)]})."""
+def _read_sequential(stream, wanted_topics: set[str] | None):
+    channels, schemas, raw = {}, {}, {}
+    for record in _records_tolerant(stream):
+        if isinstance(record, Schema):
+            schemas[record.id] = record
+        elif isinstance(record, Channel):
+            channels[record.id] = record
+            if wanted_topics is None or record.topic in wanted_topics:
+                raw.setdefault(record.id, [])
+        elif isinstance(record, Message) and record.channel_id in raw:
+            raw[record.channel_id].append((record.log_time, record.publish_time, record.data))
+    topics = {}
+    for cid, records in raw.items():
+        records.sort(key=lambda r: r[0])
+        channel = channels[cid]
+        schema = schemas.get(channel.schema_id)
+        messages = json.loads(b"[" + b",".join(r[2] for r in records) + b"]") if records else []
+        topics[channel.topic] = TopicData(
+            channel.topic, schema.name if schema else "",
+            np.array([r[0] for r in records], dtype=np.int64),
+            np.array([r[1] for r in records], dtype=np.int64), messages)
+    return channels, topics
+
+
+def read_flight(path: str, topics: Iterable[str] | None = None,
+                fields: Iterable[str] | None = None) -> Flight:
+    """Decode ``path``: all topics or only ``topics``; of the flat numeric topics all fields or
+    only ``fields`` (the others read as NaN)."""
+    wanted_topics = None if topics is None else set(topics)
     with open(path, "rb") as stream:
         try:
             summary = make_reader(stream).get_summary()
         except (McapError, EOFError, struct.error, ValueError):
             summary = None
-        if summary is not None and summary.chunk_indexes:
-            channels, schemas = dict(summary.channels), dict(summary.schemas)
-            wanted = {cid for cid, c in channels.items()
-                      if wanted_topics is None or c.topic in wanted_topics}
-            raw: dict[int, list] = {cid: [] for cid in wanted}
-            decompress = zstandard.ZstdDecompressor()
-            for index in summary.chunk_indexes:
-                stream.seek(index.chunk_start_offset)
-                chunk = next(iter(StreamReader(stream, skip_magic=True, emit_chunks=True).records))
-                if not isinstance(chunk, Chunk):
-                    continue
-                data = _decompress(chunk, decompress)
-                _walk_chunk(data, wanted, raw)
-            return channels, schemas, raw
-        stream.seek(0)
-        channels, schemas, raw = {}, {}, {}
-        for record in _records_tolerant(stream):
-            if isinstance(record, Schema):
-                schemas[record.id] = record
-            elif isinstance(record, Channel):
-                channels[record.id] = record
-                if wanted_topics is None or record.topic in wanted_topics:
-                    raw.setdefault(record.id, [])
-            elif isinstance(record, Message) and record.channel_id in raw:
-                raw[record.channel_id].append((record.log_time, record.publish_time, record.data))
-        return channels, schemas, raw
-
-
-def _decompress(chunk: Chunk, decompress) -> bytes:
-    if chunk.compression == "zstd":
-        return decompress.decompress(chunk.data, max_output_size=chunk.uncompressed_size)
-    if chunk.compression == "":
-        return chunk.data
-    raise McapError(f"unsupported chunk compression {chunk.compression!r}")
-
-
-def read_flight(path: str, topics: Iterable[str] | None = None) -> Flight:
-    """Decode ``path`` (all topics, or only ``topics``)."""
-    wanted = None if topics is None else set(topics)
-    channels, schemas, raw = _collect(str(path), wanted)
-    data: dict[str, TopicData] = {}
+        indexed = summary is not None and summary.chunk_indexes and all(
+            ci.message_index_length > 0 for ci in summary.chunk_indexes)
+        if indexed:
+            channels = dict(summary.channels)
+            schema_of = {cid: (summary.schemas[c.schema_id].name
+                               if c.schema_id in summary.schemas else "")
+                         for cid, c in channels.items()}
+            collector = _Collector({
+                cid: (c.schema_id if schema_of[cid] in COLUMN_SCHEMAS else None)
+                for cid, c in sorted(channels.items())
+                if wanted_topics is None or c.topic in wanted_topics},
+                None if fields is None else set(fields))
+            _read_indexed(stream, summary, collector)
+            data = collector.topics(channels, schema_of)
+        else:
+            stream.seek(0)
+            channels, data = _read_sequential(stream, wanted_topics)
     drones: list[str] = []
-    for cid, channel in sorted(channels.items()):
+    for _cid, channel in sorted(channels.items()):
         drone, _kind = topic_names.split_topic(channel.topic)
         if drone and drone not in drones:
             drones.append(drone)
-        if cid not in raw:
-            continue
-        records = sorted(raw[cid], key=lambda r: r[0])
-        messages = json.loads(b"[" + b",".join(r[2] for r in records) + b"]") if records else []
-        schema = schemas.get(channel.schema_id)
-        data[channel.topic] = TopicData(
-            channel.topic, schema.name if schema else "",
-            np.fromiter((r[0] for r in records), dtype=np.int64, count=len(records)),
-            np.fromiter((r[1] for r in records), dtype=np.int64, count=len(records)),
-            messages)
     return Flight(str(path), data, drones)

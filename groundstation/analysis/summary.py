@@ -22,7 +22,9 @@ from groundstation.analysis.reader import Flight, TopicData, read_flight
 
 MOTOR_MAX = 65535.0
 SATURATION_FRACTION = 0.98  # a motor command above this share of full scale counts as saturated
-SUMMARY_TOPICS_KINDS = ("state", "battery", "estimator", "link", "truth", "plan", "motors")
+# the columns the summary reads (the flat topics' other fields are not decoded)
+SUMMARY_FIELDS = ("t", "x", "y", "z", "sx", "sy", "sz", "vbat", "varPX", "varPY", "varPZ",
+                  "m1", "m2", "m3", "m4", "received", "dropped", "quality")
 
 
 @dataclass
@@ -252,7 +254,7 @@ def summarise(flight: Flight) -> list[DroneSummary]:
 
 def summary(path: str) -> dict:
     """``cf log summary`` as a JSON-ready dict: per drone, plus swarm-wide numbers."""
-    flight = read_flight(path, topics=_summary_topics(path))
+    flight = read_flight(path, topics=_summary_topics(path), fields=SUMMARY_FIELDS)
     rows = summarise(flight)
     skews = [r.start_skew for r in rows if r.start_skew is not None]
     return {

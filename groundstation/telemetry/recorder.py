@@ -26,6 +26,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from mcap.writer import CompressionType, Writer
 
+from groundstation.analysis.columns import encode_flat
 from groundstation.telemetry import topics
 
 WRAP_MS = 1 << 24  # drone log timestamps are 24-bit milliseconds
@@ -67,12 +68,18 @@ class RecorderStats:
     per_topic: dict[str, int] = field(default_factory=dict)
 
 
+_INTEGER_FIELDS = {"received", "dropped", "state"}
+
+
 def _clean(values: Mapping[str, float]) -> dict:
-    """JSON-safe: floats only, NaN/inf dropped (not valid JSON numbers)."""
+    """JSON-safe: numbers as floats (counters as ints), NaN/inf dropped (not valid JSON)."""
     out = {}
     for key, value in values.items():
-        if isinstance(value, bool | int | str) or value is None:
+        if isinstance(value, bool | str) or value is None:
             out[key] = value
+            continue
+        if key in _INTEGER_FIELDS:
+            out[key] = int(value)
             continue
         v = float(value)
         if math.isfinite(v):
@@ -260,8 +267,9 @@ class FlightRecorder:
             return host_ns
         return self._last_ns + (host_ns - self._last_host)
 
-    def _emit(self, topic: str, log_ns: int, publish_ns: int, msg: dict) -> None:
-        data = json.dumps(msg, separators=(",", ":")).encode()
+    def _emit(self, topic: str, log_ns: int, publish_ns: int, msg: dict,
+              flat: bool = False) -> None:
+        data = encode_flat(msg) if flat else json.dumps(msg, separators=(",", ":")).encode()
         self._writer.add_message(self._channels[topic], log_time=max(int(log_ns), 0), data=data,
                                  publish_time=max(int(publish_ns), 0))
         self.stats.messages += 1
@@ -282,7 +290,7 @@ class FlightRecorder:
                 self._write_host(*item, at_ns=ns)
         publish = ns if self.time_base == "drone" else host_ns
         msg = {"t": t, **_clean(payload)}
-        self._emit(topics.drone_topic(drone, kind), ns, publish, msg)
+        self._emit(topics.drone_topic(drone, kind), ns, publish, msg, flat=True)
         if kind == "state" and self._tf and "x" in msg:
             q = [msg.get("qw", 1.0), msg.get("qx", 0.0), msg.get("qy", 0.0), msg.get("qz", 0.0)]
             pos = (msg["x"], msg.get("y", 0.0), msg.get("z", 0.0))
