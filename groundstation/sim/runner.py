@@ -36,7 +36,30 @@ Sink = Callable[[int, int, bytes], None]
 
 _MAX_LAG = 0.25  # wall s behind schedule before the clock rebases instead of catching up
 _YIELD_EVERY = 0.002  # wall s between yields when running flat out
+_HANDOFF_MAX = 0.005  # wall s the clock waits at most for transports queued on the lock
+_HANDOFF_NAP = 0.0001  # wall s naps meanwhile (short enough to keep 1-2 ms chunks timely)
 _MAX_PUMP_ROUNDS = 64  # bound on reply-of-reply rounds per pump (zero-latency ping-pong)
+
+
+class SharedLock(threading.Condition):
+    """The simulator's re-entrant lock (a `threading.Condition`) that counts the threads
+    queued in ``with lock:``, so the clock thread can let them in between steps instead of
+    re-taking the lock at once (CPython locks are not fair: a clock running flat out
+    would starve the transports, and cflib resends what is not answered within 0.2-1 s)."""
+
+    def __init__(self) -> None:
+        super().__init__(threading.RLock())
+        self._count = threading.Lock()
+        self.waiting = 0
+
+    def __enter__(self) -> bool:
+        with self._count:
+            self.waiting += 1
+        try:
+            return super().__enter__()
+        finally:
+            with self._count:
+                self.waiting -= 1
 
 
 @dataclass
@@ -62,7 +85,7 @@ class SimRunner:
         self.swarm = swarm
         self.firmware = firmware
         self.chunk = chunk
-        self.lock = threading.Condition(threading.RLock())
+        self.lock = SharedLock()
         self.errors = 0
         self._speed = float(speed)
         self._routes: dict[int, _Route] = {}
@@ -238,11 +261,20 @@ class SimRunner:
                     self._log_error("simulator step failed")
                 now = self.time
                 self.lock.notify_all()
+            self._hand_over()
             if self._pace(now):
                 last_yield = time.perf_counter()
             elif time.perf_counter() - last_yield > _YIELD_EVERY:
                 time.sleep(0)  # flat out: still let the transports take the lock
                 last_yield = time.perf_counter()
+
+    def _hand_over(self) -> None:
+        """Let threads queued on the lock take it before the next step (bounded wait)."""
+        if not self.lock.waiting:
+            return
+        deadline = time.perf_counter() + _HANDOFF_MAX
+        while self.lock.waiting and time.perf_counter() < deadline:
+            time.sleep(_HANDOFF_NAP)
 
     def _pace(self, now: float) -> bool:
         """Sleep until wall time catches up with simulated time ``now``; True if it slept."""
