@@ -31,9 +31,15 @@ pytestmark = pytest.mark.timeout(60)
 
 @pytest.fixture(scope="module", autouse=True)
 def _toc_cache(tmp_path_factory):
-    """A private TOC cache: the second connection skips the TOC download."""
+    """A private TOC cache: the second connection skips the TOC download.
+
+    The directory exists beforehand: cflib's TocCache creates it without
+    ``exist_ok``, which races when drones connect in parallel.
+    """
+    cache = tmp_path_factory.mktemp("cache")
+    (cache / "cf" / "toc").mkdir(parents=True)
     with pytest.MonkeyPatch.context() as mp:
-        mp.setenv("XDG_CACHE_HOME", str(tmp_path_factory.mktemp("cache")))
+        mp.setenv("XDG_CACHE_HOME", str(cache))
         yield
 
 
@@ -302,3 +308,35 @@ def test_cli_push_uses_each_drones_firmware_profile_from_swarm_toml(tmp_path):
     swarm_toml.write_text('[drones.cf1]\nuri = "sim://0"\n')
     missing = runner.invoke(main, ["params", "diff", "--swarm", str(swarm_toml)])
     assert missing.exit_code == 2 and "give a PROFILE" in missing.stderr
+
+
+def test_cli_check_validates_offline(tmp_path):
+    from groundstation.cli import main
+
+    child = tmp_path / "child.toml"
+    child.write_text('extends = "mellinger"\n[ctrlMel]\nkp_xy = 0.3\n')
+    result = CliRunner().invoke(main, ["params", "check", str(child), "--json"])
+    assert result.exit_code == 0, result.stderr
+    document = json.loads(result.stdout)
+    assert document["values"]["ctrlMel.kp_xy"] == 0.3 and document["extends"] == ["mellinger"]
+    assert document["sources"]["ctrlMel.kp_xy"] == f"{child}:3"
+    table = CliRunner().invoke(main, ["params", "check", "kalman-mocap"])
+    assert table.exit_code == 0 and "mellinger.toml" in table.stderr
+    child.write_text('extends = "mellinger"\n[ctrlMel]\nkp_xy = "soft"\n')
+    bad = CliRunner().invoke(main, ["params", "check", str(child)])
+    assert bad.exit_code == 2 and f"{child}:3: ctrlMel.kp_xy: expected a number" in bad.stderr
+
+
+def test_pushed_group_mask_selects_which_drones_a_command_reaches(tmp_path):
+    path = tmp_path / "group.toml"
+    path.write_text("[hlCommander]\ngroupmask = 2\n")
+    sim = SimSwarm(2, initial_positions=[[0, 0, 0], [1, 0, 0]])
+    for key, value in load_profile(path).items():
+        sim.set_param(1, key, value)
+    for index in range(2):
+        sim.arm(index, True)
+        assert sim.hl_takeoff(index, 0.5, 1.0)
+    sim.step(1.5)
+    assert sim.hl_go_to(0, [0, 0, 1.0], 0.0, 1.0, group_mask=2) is False  # mask 0 drone
+    assert sim.hl_go_to(1, [1, 0, 1.0], 0.0, 1.0, group_mask=2) is True
+    assert sim.hl_go_to(0, [0, 0, 1.0], 0.0, 1.0, group_mask=0) is True  # 0 reaches all

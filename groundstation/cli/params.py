@@ -239,3 +239,25 @@ def _fail_on_errors(errors: Mapping[str, str | None]) -> None:
     bad = {n: e for n, e in errors.items() if e}
     if bad:
         raise OperationalError("; ".join(f"{n}: {e}" for n, e in bad.items()))
+
+
+@command.command()
+@click.argument("profile")
+@click.option("--json", "as_json", is_flag=True, help="Print one JSON document on stdout.")
+def check(profile: str, as_json: bool) -> None:
+    """Validate a profile offline: resolved values, where each was set (no drones needed)."""
+    prof = load_or_input_error(profile)
+    if as_json:
+        _emit({**prof.to_json(), "sources": {k: f"{e.path}:{e.line}"
+                                             for k, e in prof.entries.items()}})
+        return
+    table = Table(title=f"profile {prof.name}" + (f" (extends {' -> '.join(prof.chain[1:])})"
+                                                  if len(prof.chain) > 1 else ""),
+                  caption=escape(prof.description), title_justify="left")
+    for column in ("parameter", "value", "range", "set in"):
+        table.add_column(column)
+    for key, entry in prof.entries.items():
+        spec = SCHEMA[key]
+        where = f"{Path(entry.path).name}:{entry.line}" if entry.line else Path(entry.path).name
+        table.add_row(key, _fmt(key, entry.value), escape(spec.describe_range()), where)
+    _console().print(table)
