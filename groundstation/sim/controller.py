@@ -36,6 +36,7 @@ import math
 import numpy as np
 
 from firmware_params.model import CRAZYFLIE_2, VehicleModel
+from groundstation.sim.dynamics import ROTATION_QQ
 
 PWM_PER_NEWTON = 132000.0
 PWM_MAX = 65535.0
@@ -61,16 +62,16 @@ class Mixer:
     """
 
     def __init__(self, model: VehicleModel = CRAZYFLIE_2, epsilon: float = 0.05):
-        inverse_t = model.inverse_mixer().T  # [T, tau] @ inverse_t = Omega^2
-        self._inverse_thrust = inverse_t[0].copy()
-        self._inverse_torque = inverse_t[1:].copy()
+        inverse = model.inverse_mixer()  # Omega^2 = inverse @ [T, tau]
+        self._inverse_thrust = inverse[:, :1].copy()  # (4, 1)
+        self._inverse_torque = inverse[:, 1:].copy()  # (4, 3)
         self.t_plus = (1.0 - epsilon) * model.max_thrust
         self.t_minus = model.hover_thrust
         self.omega_sq_max = model.rotor_speed_max**2
         self.omega_sq_min = model.rotor_speed_min**2
 
     def __call__(self, thrust: np.ndarray, torque: np.ndarray, z_up: np.ndarray) -> np.ndarray:
-        """Rotor speeds (n, 4) rad/s for thrust (n,) N, torque (n, 3) N m, z_B . z_G (n,)."""
+        """Rotor speeds (4, n) rad/s for thrust (n,) N, torque (3, n) N m, z_B . z_G (n,)."""
         if z_up.min() < 0.0:
             sin_sq = 1.0 - z_up * z_up
             t_max = np.where(z_up >= 0.0, self.t_plus,
@@ -78,11 +79,11 @@ class Mixer:
         else:
             t_max = self.t_plus
         thrust = np.maximum(np.minimum(thrust, t_max), 0.0)
-        omega_sq = np.dot(torque, self._inverse_torque)  # (2.11)
-        omega_sq += thrust[:, None] * self._inverse_thrust
+        omega_sq = np.dot(self._inverse_torque, torque)  # (2.11)
+        omega_sq += self._inverse_thrust * thrust
         if omega_sq.max() > self.omega_sq_max:  # keep the torques, give up thrust
-            excess = omega_sq.max(axis=1) - self.omega_sq_max
-            omega_sq -= np.maximum(excess, 0.0)[:, None]
+            excess = omega_sq.max(axis=0) - self.omega_sq_max
+            omega_sq -= np.maximum(excess, 0.0)
             np.minimum(omega_sq, self.omega_sq_max, out=omega_sq)
         np.maximum(omega_sq, self.omega_sq_min, out=omega_sq)
         return np.sqrt(omega_sq, out=omega_sq)
@@ -109,19 +110,21 @@ class GeometricController:
         self.model = model
         self.units = torque_units(model)
         self.i_error = np.zeros((count, 3))
-        self.i_error_m = np.zeros((count, 3))
-        self.prev_rate_error = np.zeros((count, 2))
+        self.i_error_m_rows = np.zeros((3, count))
+        self._prev_rows = np.zeros((2, count))
         self._fresh = np.ones(count, dtype=bool)
+        self._w = np.zeros((8, 10, count))
+        self._w[7] = _R_COLUMNS[2, 2][:, None]  # z_B . z_G = R_22
         self.force = np.zeros((count, 3))
         self.force[:, 2] = model.hover_thrust
         self._rd_t = np.tile(np.eye(3), (count, 1, 1))
-        self._m = np.zeros((count, 3, 3))
-        self._e_r = np.zeros((count, 3))
         self.omega_ref = np.zeros((count, 3))
-        self._has_feed_forward = False
         self.thrust_n = np.zeros(count)
-        self.torque = np.zeros((count, 3))
+        self.torque_rows = np.zeros((3, count))
         self.load_gains()
+        rd_t = np.zeros((3, 3, count))
+        rd_t[0, 0] = rd_t[1, 1] = rd_t[2, 2] = 1.0
+        self._attitude_map(rd_t, *(self.force.T))
 
     def load_gains(self) -> None:
         """(Re)read the ``ctrlMel.*`` parameter arrays into per-drone gain arrays."""
@@ -141,12 +144,16 @@ class GeometricController:
         self.kd_omega = p["ctrlMel.kd_omega_rp"][:, None] * self.units[:2]
         self.mass = p["ctrlMel.mass"][:, None].copy()
         self.thrust_gain = p["ctrlMel.massThrust"] / PWM_PER_NEWTON
+        # component-major copies for the 500 Hz part
+        self._kR, self._kw, self._ki_m = self.kR.T.copy(), self.kw.T.copy(), self.ki_m.T.copy()
+        self._i_range_m = self.i_range_m.T.copy()
+        self._kd_omega = self.kd_omega.T.copy()
 
     def reset(self, mask: np.ndarray | None = None) -> None:
         """Clear integrators (all drones or where mask)."""
         sel = slice(None) if mask is None else mask
         self.i_error[sel] = 0.0
-        self.i_error_m[sel] = 0.0
+        self.i_error_m_rows[:, sel] = 0.0
         self._fresh[sel] = True
 
     def update_position(self, setpoint: np.ndarray, position: np.ndarray,
@@ -187,48 +194,74 @@ class GeometricController:
         om[:, 0] = -(jx * yx + jy * yy + jz * yz) * scale
         om[:, 1] = (jx * xx + jy * xy + jz * xz) * scale
         om[:, 2] = setpoint[:, 1, 3] * zz
-        self._has_feed_forward = bool(om.any())
+        self._attitude_map(rd_t, fx, fy, fz)
+
+    def _attitude_map(self, rd_t: np.ndarray, fx, fy, fz) -> None:
+        """Per-drone linear maps from the q q^T features to the 500 Hz quantities.
+
+        With R_d and F fixed between position updates, e_R, R^T R_d omega_r,
+        T = F . z_B (5.14)-(5.19) and z_B . z_G are all linear in R, hence in
+        the ten q q^T features: W (8, 10, n) holds those maps.
+        """
+        om = self.omega_ref.T  # (3, n)
+        x_d, y_d, z_d = rd_t  # each (3 components, n)
+        u = x_d * om[0] + y_d * om[1] + z_d * om[2]  # R_d omega_r, world frame
+        vecs = np.stack([x_d, y_d, z_d, u, np.stack([fx, fy, fz])])  # (5, 3, n)
+        # p[j, f, v, n] = sum_k C[j, k, f] vecs[v, k, n] = vecs_v . (column j of R_f)
+        p = np.tensordot(_R_COLUMNS, vecs, axes=([1], [1]))
+        w = self._w
+        np.subtract(p[1, :, 2], p[2, :, 1], out=w[0])  # vee(R_d^T R - R^T R_d)
+        np.subtract(p[2, :, 0], p[0, :, 2], out=w[1])
+        np.subtract(p[0, :, 1], p[1, :, 0], out=w[2])
+        w[3:6] = p[:, :, 3]  # R^T (R_d omega_r)
+        w[6] = p[2, :, 4]  # F . R e_z
+
+    def update_attitude_rows(self, qq: np.ndarray, gyro: np.ndarray, dt: float
+                             ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """500 Hz part from q q^T features (10, n) and body rates (3, n) rad/s.
+
+        Returns thrust (n,) N, torque (3, n) N m and z_B . z_G (n,).
+        """
+        y = np.einsum("rfn,fn->rn", self._w, qq)
+        e_r = y[0:3]  # the firmware's e_R: vee(R_d^T R - R^T R_d), -2 x (5.16)
+        e_w = y[3:6]
+        e_w -= gyro  # (5.19): R^T R_d omega_r - omega
+        i_m = self.i_error_m_rows
+        i_m -= e_r * dt
+        np.minimum(i_m, self._i_range_m, out=i_m)
+        np.maximum(i_m, -self._i_range_m, out=i_m)
+        torque = self._kw * e_w  # (5.20) + integral + rate derivative
+        torque -= self._kR * e_r
+        torque += self._ki_m * i_m
+        if self._fresh.any():
+            self._prev_rows[:, self._fresh] = e_w[:2, self._fresh]
+            self._fresh[:] = False
+        d_err = e_w[:2] - self._prev_rows
+        d_err *= self._kd_omega
+        d_err *= 1.0 / dt
+        torque[:2] += d_err
+        self._prev_rows = e_w[:2].copy()
+        thrust_n = y[6]
+        if thrust_n.min() <= 0.0:
+            off = thrust_n <= 0.0
+            torque[:, off] = 0.0
+            self.reset(off)
+        self.thrust_n = thrust_n
+        self.torque_rows = torque
+        return thrust_n * self.thrust_gain, torque, y[7]
+
+    @property
+    def torque(self) -> np.ndarray:
+        return self.torque_rows.T
+
+    @property
+    def i_error_m(self) -> np.ndarray:
+        return self.i_error_m_rows.T
 
     @property
     def desired_rotation(self) -> np.ndarray:
         """R_d (n, 3, 3): columns x_d, y_d, z_d."""
         return self._rd_t.transpose(0, 2, 1)
-
-    def update_attitude(self, rotation: np.ndarray, gyro: np.ndarray, dt: float
-                        ) -> tuple[np.ndarray, np.ndarray]:
-        """Thrust (n,) N and torque (n, 3) N m from attitude R_BG and body rates (rad/s)."""
-        thrust_n = np.einsum("ij,ij->i", self.force, rotation[:, :, 2])  # (5.14)
-        m = np.matmul(self._rd_t, rotation, out=self._m)  # R_d^T R
-        e_r = self._e_r  # vee(R_d^T R - R^T R_d) = -2 e_R of (5.16)
-        np.subtract(m[:, 2, 1], m[:, 1, 2], out=e_r[:, 0])
-        np.subtract(m[:, 0, 2], m[:, 2, 0], out=e_r[:, 1])
-        np.subtract(m[:, 1, 0], m[:, 0, 1], out=e_r[:, 2])
-        if self._has_feed_forward:  # e_omega = R^T R_d omega_r - omega (5.19)
-            e_w = np.einsum("nji,nj->ni", m, self.omega_ref)
-            e_w -= gyro
-        else:
-            e_w = -gyro
-        i_m = self.i_error_m
-        i_m -= e_r * dt
-        np.minimum(i_m, self.i_range_m, out=i_m)
-        np.maximum(i_m, -self.i_range_m, out=i_m)
-        torque = self.kw * e_w
-        torque -= self.kR * e_r
-        torque += self.ki_m * i_m
-        if self._fresh.any():
-            self.prev_rate_error[self._fresh] = e_w[self._fresh, :2]
-            self._fresh[:] = False
-        d_err = e_w[:, :2] - self.prev_rate_error
-        d_err *= self.kd_omega / dt
-        torque[:, :2] += d_err
-        self.prev_rate_error = e_w[:, :2]
-        if thrust_n.min() <= 0.0:
-            off = thrust_n <= 0.0
-            torque[off] = 0.0
-            self.reset(off)
-        self.thrust_n = thrust_n
-        self.torque = torque
-        return thrust_n * self.thrust_gain, torque
 
     @property
     def cmd_thrust(self) -> np.ndarray:
@@ -239,6 +272,14 @@ class GeometricController:
     def cmd_torque(self) -> np.ndarray:
         """Roll, pitch, yaw commands in firmware units (right-handed signs)."""
         return self.torque / self.units
+
+
+def _rotation_columns() -> np.ndarray:
+    """C (3, 3, 10): R[k, j] = sum_f C[j, k, f] qq_f over the ten q q^T features."""
+    return ROTATION_QQ.reshape(3, 3, 10).transpose(1, 0, 2).copy()
+
+
+_R_COLUMNS = _rotation_columns()
 
 
 class CascadedPID:
@@ -317,8 +358,16 @@ class CascadedPID:
         ref[:, 2] = yaw
         self.thrust_pwm = np.clip(self.thrust_base + 1000.0 * u[:, 2], self.thrust_min, PWM_MAX)
 
+    def update_attitude_rows(self, qq: np.ndarray, gyro: np.ndarray, dt: float
+                             ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Same interface as `GeometricController.update_attitude_rows`."""
+        rotation = np.dot(ROTATION_QQ, qq).T.reshape(-1, 3, 3)
+        thrust, torque = self.update_attitude(rotation, gyro.T, dt)
+        return thrust, torque.T, rotation[:, 2, 2]
+
     def update_attitude(self, rotation: np.ndarray, gyro: np.ndarray, dt: float
                         ) -> tuple[np.ndarray, np.ndarray]:
+        """Thrust (n,) N and torque (n, 3) N m from R_BG (n, 3, 3) and body rates (n, 3)."""
         r = rotation
         angles = np.stack([np.arctan2(r[:, 2, 1], r[:, 2, 2]),
                            -np.arcsin(np.clip(r[:, 2, 0], -1.0, 1.0)),

@@ -174,7 +174,8 @@ def _qq_tensor(tensor16: np.ndarray) -> np.ndarray:
     return out
 
 
-_ROT_QQ = _qq_tensor(ROTATION_TENSOR).T.copy()  # (9, 10): R.flatten() from q q^T features
+ROTATION_QQ = _qq_tensor(ROTATION_TENSOR).T.copy()  # (9, 10): R.flatten() from q q^T features
+_ROT_QQ = ROTATION_QQ
 
 
 class RigidBodies:
@@ -201,6 +202,7 @@ class RigidBodies:
         self.ext[6] = 1.0
         self._features = np.zeros((len(FEATURE_PAIRS), count))
         self._out = np.zeros((N_OUT, count))
+        np.multiply(self.ext[FEATURE_ROWS_A], self.ext[FEATURE_ROWS_B], out=self._features)
         self._no_impact = np.zeros(count)
         self._no_impact.setflags(write=False)
         self._big = self._feature_map(dt)
@@ -283,6 +285,15 @@ class RigidBodies:
     def command(self, omega_cmd: np.ndarray) -> None:
         """Set rotor speed commands (count, 4) rad/s, within [Omega_min, Omega_max]."""
         np.multiply(omega_cmd.T, self._alpha, out=self.ext[17:21])
+
+    def command_rows(self, omega_cmd: np.ndarray) -> None:
+        """Set rotor speed commands given as (4, count) rad/s."""
+        np.multiply(omega_cmd, self._alpha, out=self.ext[17:21])
+
+    @property
+    def qq_features(self) -> np.ndarray:
+        """(10, count) q q^T features of the last step's start: R = ROTATION_QQ @ them."""
+        return self._features[0:10]
 
     # integration -------------------------------------------------------------
     def step(self) -> np.ndarray:

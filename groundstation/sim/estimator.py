@@ -45,7 +45,7 @@ class SimulatedIMU:
         self.acc_bias = rng.normal(0.0, ACC_BIAS, (count, 3))
         self.acc = np.zeros((count, 3))  # m/s^2 body
         self.acc[:, 2] = gravity
-        self.gyro = np.zeros((count, 3))  # rad/s body
+        self.gyro_rows = np.zeros((3, count))  # rad/s body, component-major
 
     def sample_acc(self, rotation: np.ndarray, world_acc: np.ndarray) -> np.ndarray:
         """f_B = R^T (a + g z_G) + bias + noise, m/s^2."""
@@ -55,9 +55,10 @@ class SimulatedIMU:
                     + self.rng.normal(0.0, ACC_NOISE, (self.count, 3)))
         return self.acc
 
-    def sample_gyro(self, body_rates: np.ndarray, noise: np.ndarray) -> np.ndarray:
-        np.add(body_rates, noise, out=self.gyro)
-        return self.gyro
+    @property
+    def gyro(self) -> np.ndarray:
+        """(count, 3) rad/s, the last gyro sample."""
+        return self.gyro_rows.T
 
 
 class PositionEstimator:

@@ -189,28 +189,28 @@ class SimSwarm:
         self._supervise(rot, dt)
 
     def _attitude_update(self) -> None:
-        rot = self.bodies.sensed_rotation()
         k = self._gyro_k
         if k >= self._gyro_noise.shape[0]:
-            self._gyro_noise = self.rng.normal(0.0, GYRO_NOISE, (100, self.count, 3))
+            self._gyro_noise = self.rng.normal(0.0, GYRO_NOISE, (100, 3, self.count))
             k = 0
         self._gyro_k = k + 1
-        gyro = self.imu.sample_gyro(self.bodies.body_rates, self._gyro_noise[k])
+        gyro = np.add(self.bodies.ext[10:13], self._gyro_noise[k], out=self.imu.gyro_rows)
+        qq = self.bodies.qq_features
         dt = DT * CONTROL_DIVIDER
         controllers = self._controllers
         if len(controllers) == 1:
-            thrust, torque = controllers[0][0].update_attitude(rot, gyro, dt)
+            thrust, torque, z_up = controllers[0][0].update_attitude_rows(qq, gyro, dt)
         else:
             (c0, m0), (c1, _) = controllers
-            t0, q0 = c0.update_attitude(rot, gyro, dt)
-            t1, q1 = c1.update_attitude(rot, gyro, dt)
+            t0, q0, z_up = c0.update_attitude_rows(qq, gyro, dt)
+            t1, q1, _ = c1.update_attitude_rows(qq, gyro, dt)
             thrust = np.where(m0, t0, t1)
-            torque = np.where(m0[:, None], q0, q1)
-        omega = self.mixer(thrust, torque, rot[:, 2, 2])
+            torque = np.where(m0, q0, q1)
+        omega = self.mixer(thrust, torque, z_up)
         enabled = self.motors_enabled
-        omega *= enabled[:, None]
+        omega *= enabled
         self._thrust = thrust * enabled
-        self.bodies.command(omega)
+        self.bodies.command_rows(omega)
 
     def _supervise(self, rot: np.ndarray, dt: float) -> None:
         upside_down = rot[:, 2, 2] < 0.0
