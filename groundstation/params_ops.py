@@ -209,6 +209,17 @@ class DroneResult:
     def ok(self) -> bool:
         return self.status in ("ok", "in_sync")
 
+    def __str__(self) -> str:
+        """One line: status, what changed, why not."""
+        text = {"ok": f"ok, {len(self.changes)} changed", "in_sync": "ok, already in sync",
+                "refused": "refused, nothing written", "rolled_back": "failed, rolled back",
+                "failed": "failed"}.get(self.status, self.status)
+        if self.persisted:
+            text += f", {len(self.persisted)} stored"
+        details = [self.error] if self.error else []
+        details += [f"{k}: {v}" for k, v in self.problems.items()] + self.rollback_errors
+        return text + (f" ({'; '.join(details)})" if details else "")
+
     def to_json(self) -> dict:
         return {"drone": self.drone, "status": self.status, "ok": self.ok,
                 "changes": [c.to_json() for c in self.changes], "problems": self.problems,

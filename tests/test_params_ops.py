@@ -111,6 +111,8 @@ class TestLiveSwarm:
         results = push_all(links, profile)
         assert results["cf3"].status == "rolled_back" and not results["cf3"].ok
         assert "ctrlMel.kd_xy" in results["cf3"].error
+        assert str(results["cf3"]).startswith("failed, rolled back (ctrlMel.kd_xy: wrote 0.15")
+        assert str(results["cf1"]) == "ok, 4 changed"
         assert [c.name for c in results["cf3"].changes][-1] == "ctrlMel.kd_xy"
         assert _live(swarm.sim, 2, names) == pytest.approx(before)  # kp_xy and the rest too
         for name in ("cf1", "cf2", "cf4"):
