@@ -288,8 +288,9 @@ def apply_profile(scf: Any, profile: Profile | str | Path, persist: bool = False
     Validates against the drone's own TOC first (refused: nothing written),
     writes the differing values, verifies echo and read-back, and on the first
     failure restores every value it wrote.  ``persist`` stores the profile's
-    persistent parameters after all writes verified.  Never raises for drone
-    failures: they are in the result (``ok`` False).
+    persistent parameters after all writes verified (a failed store is reported,
+    the RAM values stay).  Never raises for drone failures: they are in the
+    result (``ok`` False); a bad profile raises `ProfileError` before any traffic.
     """
     began = time.monotonic()
     profile = _profile(profile)
@@ -371,7 +372,8 @@ def run_parallel(links: Mapping[str, Any], work: Callable[[str, Any], T],
     """``work(name, scf)`` in one thread per drone; one deadline for all.
 
     A drone still working at the deadline gets ``on_timeout(name)`` (or is
-    left out when None).  Results keep the order of ``links``.
+    left out when None); its daemon thread is abandoned, not killed (each of
+    its waits has its own timeout).  Results keep the order of ``links``.
     """
     results: dict[str, T] = {}
     lock = threading.Lock()
