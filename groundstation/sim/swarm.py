@@ -14,6 +14,11 @@ Every drone runs, at firmware-like rates and vectorised over the swarm:
 
 `step(duration)` advances in fixed 1 ms steps (a remainder carries over), so
 Python work per step is a fixed handful of numpy calls whatever the swarm size.
+The controllers see the true attitude at the start of the last physics step
+(<= 1 ms old) and a gyro with white noise; position and velocity come from
+the estimator.  Crashes: floor contact faster than `CRASH_SPEED` or upside
+down for `TUMBLE_TIME` (if ``supervisor.tmblChckEn``) stop and lock a drone.
+By default motors stay off until `arm` (``require_arming``).
 Parameters and log variables are read and written by their firmware names
 (`groundstation.sim.variables`).
 """
