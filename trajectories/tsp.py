@@ -220,19 +220,24 @@ class _Path:
         rev_ok = self.sym & (length > 1)
         # gaps in edges, against every segment
         x = c[seq[edges]][:, seq]  # x[:, k] = c[S[g], S[k]]
-        y = ct[seq[edges + 1]][:, seq]  # y[:, k] = c[S[k], S[g+1]]
+        y = (c if self.sym else ct)[seq[edges + 1]][:, seq]  # y[:, k] = c[S[k], S[g+1]]
         base = d[edges][:, None] + removed[None, :]
         fwd_a = x[:, s] + y[:, e] - base
         rev_a = np.where(rev_ok, x[:, e] + y[:, s] - base, np.inf)
         gap_a = np.where(self.valid_or.T[edges], np.minimum(fwd_a, rev_a), np.inf)
-        # segments whose removal edges are in edges, against every gap
-        rows = np.concatenate([edges + 1, edges] + [edges - k for k in (1, 2)])
-        rows = rows[(rows >= 1) & (rows <= n)]
-        t = np.unique(np.concatenate([rows + (k - 1) * n - 1 for k in (1, 2, 3)]))
-        f_col = ct[seq[s[t]]][:, seq]  # f_col[:, k] = c[S[k], f]
+        # segments whose removal edges are in edges (s - 1 or e), against every gap
+        t = []
+        for k in (1, 2, 3):
+            starts = np.concatenate((edges + 1, edges - k + 1))
+            t.append(starts[(starts >= 1) & (starts <= n)] + (k - 1) * n - 1)
+        t = np.unique(np.concatenate(t))
         f_row = c[seq[s[t]]][:, seq]  # c[f, S[k]]
         l_row = c[seq[e[t]]][:, seq]  # c[l, S[k]]
-        l_col = ct[seq[e[t]]][:, seq]  # c[S[k], l]
+        if self.sym:
+            f_col, l_col = f_row, l_row
+        else:
+            f_col = ct[seq[s[t]]][:, seq]  # c[S[k], f]
+            l_col = ct[seq[e[t]]][:, seq]  # c[S[k], l]
         base_b = d[None, :] + removed[t][:, None]
         fwd_b = f_col[:, :-1] + l_row[:, 1:] - base_b
         rev_b = np.where(rev_ok[t][:, None], l_col[:, :-1] + f_row[:, 1:] - base_b, np.inf)
@@ -311,7 +316,7 @@ def _move_segment(seq: np.ndarray, s: int, length: int, g: int, rev: bool) -> np
 
 def default_kicks(n: int) -> int:
     """Double-bridge kicks of `local_search_order` for n jobs (fixed, so results are seeded)."""
-    return int(np.clip(4 * n, 50, 400))
+    return int(np.clip(3 * n, 50, 300))
 
 
 def local_search_order(
