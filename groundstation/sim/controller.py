@@ -38,6 +38,7 @@ import numpy as np
 from firmware_params.model import CRAZYFLIE_2, VehicleModel
 from groundstation.sim.dynamics import ROTATION_QQ
 
+_min, _max, _any = np.minimum.reduce, np.maximum.reduce, np.logical_or.reduce
 PWM_PER_NEWTON = 132000.0
 PWM_MAX = 65535.0
 DEG = math.pi / 180.0
@@ -72,7 +73,7 @@ class Mixer:
 
     def __call__(self, thrust: np.ndarray, torque: np.ndarray, z_up: np.ndarray) -> np.ndarray:
         """Rotor speeds (4, n) rad/s for thrust (n,) N, torque (3, n) N m, z_B . z_G (n,)."""
-        if z_up.min() < 0.0:
+        if _min(z_up) < 0.0:
             sin_sq = 1.0 - z_up * z_up
             t_max = np.where(z_up >= 0.0, self.t_plus,
                              self.t_minus + (self.t_plus - self.t_minus) * sin_sq)
@@ -81,7 +82,7 @@ class Mixer:
         thrust = np.maximum(np.minimum(thrust, t_max), 0.0)
         omega_sq = np.dot(self._inverse_torque, torque)  # (2.11)
         omega_sq += self._inverse_thrust * thrust
-        if omega_sq.max() > self.omega_sq_max:  # keep the torques, give up thrust
+        if _max(omega_sq, axis=None) > self.omega_sq_max:  # keep the torques, give up thrust
             excess = omega_sq.max(axis=0) - self.omega_sq_max
             omega_sq -= np.maximum(excess, 0.0)
             np.minimum(omega_sq, self.omega_sq_max, out=omega_sq)
@@ -233,7 +234,7 @@ class GeometricController:
         torque = self._kw * e_w  # (5.20) + integral + rate derivative
         torque -= self._kR * e_r
         torque += self._ki_m * i_m
-        if self._fresh.any():
+        if _any(self._fresh):
             self._prev_rows[:, self._fresh] = e_w[:2, self._fresh]
             self._fresh[:] = False
         d_err = e_w[:2] - self._prev_rows
@@ -242,7 +243,7 @@ class GeometricController:
         torque[:2] += d_err
         self._prev_rows = e_w[:2].copy()
         thrust_n = y[6]
-        if thrust_n.min() <= 0.0:
+        if _min(thrust_n) <= 0.0:
             off = thrust_n <= 0.0
             torque[:, off] = 0.0
             self.reset(off)

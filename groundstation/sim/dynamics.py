@@ -24,6 +24,7 @@ import numpy as np
 from firmware_params.model import CRAZYFLIE_2, VehicleModel
 
 POS, VEL, QUAT, RATE = slice(0, 3), slice(3, 6), slice(6, 10), slice(10, 13)
+_min = np.minimum.reduce  # no Python wrapper: matters at 1 kHz
 STATE_DIM = 13
 
 
@@ -310,7 +311,7 @@ class RigidBodies:
         acc += self._gdt
         ext[:17] += out[:17]
         ext[6:10] /= np.sqrt(out[18])  # renormalise
-        if ext[2].min() < 0.0:
+        if _min(ext[2]) < 0.0:
             return self._floor()
         return self._no_impact
 
