@@ -13,7 +13,8 @@ $(STAMP): pyproject.toml
 	touch $(STAMP)
 
 demo: $(STAMP)
-	$(BIN)/cf mission examples/four_drones.toml --sim 4 --log demo-flight.mcap
+	$(BIN)/cf mission examples/four_drones.toml --sim 4 --sim-speed 4 --log demo-flight.mcap
+	$(BIN)/cf log summary demo-flight.mcap
 
 test: $(STAMP)
 	$(BIN)/ruff check groundstation trajectories firmware_params tests bench
