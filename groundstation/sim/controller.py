@@ -110,22 +110,22 @@ class GeometricController:
         self.params = params
         self.model = model
         self.units = torque_units(model)
-        self.i_error = np.zeros((count, 3))
+        self.i_error_rows = np.zeros((3, count))
         self.i_error_m_rows = np.zeros((3, count))
         self._prev_rows = np.zeros((2, count))
         self._fresh = np.ones(count, dtype=bool)
         self._w = np.zeros((8, 10, count))
         self._w[7] = _R_COLUMNS[2, 2][:, None]  # z_B . z_G = R_22
-        self.force = np.zeros((count, 3))
-        self.force[:, 2] = model.hover_thrust
-        self._rd_t = np.tile(np.eye(3), (count, 1, 1))
-        self.omega_ref = np.zeros((count, 3))
+        self.force_rows = np.zeros((3, count))
+        self.force_rows[2] = model.hover_thrust
+        self._vecs = np.zeros((3, 5, count))
+        for a in range(3):
+            self._vecs[a, a] = 1.0  # R_d = I
+        self.omega_ref_rows = np.zeros((3, count))
         self.thrust_n = np.zeros(count)
         self.torque_rows = np.zeros((3, count))
         self.load_gains()
-        rd_t = np.zeros((3, 3, count))
-        rd_t[0, 0] = rd_t[1, 1] = rd_t[2, 2] = 1.0
-        self._attitude_map(rd_t, *(self.force.T))
+        self._attitude_map()
 
     def load_gains(self) -> None:
         """(Re)read the ``ctrlMel.*`` parameter arrays into per-drone gain arrays."""
@@ -145,7 +145,10 @@ class GeometricController:
         self.kd_omega = p["ctrlMel.kd_omega_rp"][:, None] * self.units[:2]
         self.mass = p["ctrlMel.mass"][:, None].copy()
         self.thrust_gain = p["ctrlMel.massThrust"] / PWM_PER_NEWTON
-        # component-major copies for the 500 Hz part
+        # component-major copies
+        self._kp, self._kd, self._ki = self.kp.T.copy(), self.kd.T.copy(), self.ki.T.copy()
+        self._i_range = self.i_range.T.copy()
+        self._mass = self.mass[:, 0].copy()
         self._kR, self._kw, self._ki_m = self.kR.T.copy(), self.kw.T.copy(), self.ki_m.T.copy()
         self._i_range_m = self.i_range_m.T.copy()
         self._kd_omega = self.kd_omega.T.copy()
@@ -153,69 +156,95 @@ class GeometricController:
     def reset(self, mask: np.ndarray | None = None) -> None:
         """Clear integrators (all drones or where mask)."""
         sel = slice(None) if mask is None else mask
-        self.i_error[sel] = 0.0
+        self.i_error_rows[:, sel] = 0.0
         self.i_error_m_rows[:, sel] = 0.0
         self._fresh[sel] = True
 
     def update_position(self, setpoint: np.ndarray, position: np.ndarray,
                         velocity: np.ndarray, dt: float) -> None:
-        """setpoint (n, 4, 4): [pos, vel, acc, jerk] x [x, y, z, yaw]."""
-        e = setpoint[:, 0, :3] - position  # (5.13)
-        ev = setpoint[:, 1, :3] - velocity
-        i = self.i_error
+        """setpoint (n, 4, 4): [pos, vel, acc, jerk] x [x, y, z, yaw]; estimate (n, 3) m, m/s.
+
+        Works component-major ((3, n) rows) so every numpy call runs over the swarm.
+        """
+        sp = np.ascontiguousarray(setpoint.transpose(1, 2, 0))  # (4 derivs, 4 axes, n)
+        e = sp[0, :3] - position.T  # (5.13)
+        ev = sp[1, :3] - velocity.T
+        i = self.i_error_rows
         i += e * dt
-        np.minimum(i, self.i_range, out=i)
-        np.maximum(i, -self.i_range, out=i)
-        force = self.kp * e  # (5.14) with the firmware's integral term
-        force += self.kd * ev
-        force += self.ki * i
-        force += self.mass * setpoint[:, 2, :3]
-        force[:, 2] += self.mass[:, 0] * self.model.gravity
-        self.force = force
-        fx, fy, fz = force.T.copy()
+        np.minimum(i, self._i_range, out=i)
+        np.maximum(i, -self._i_range, out=i)
+        force = self._kp * e  # (5.14) with the firmware's integral term
+        force += self._kd * ev
+        force += self._ki * i
+        force += self._mass * sp[2, :3]
+        force[2] += self._mass * self.model.gravity
+        self.force_rows = force
+        fx, fy, fz = force
         norm = np.sqrt(fx * fx + fy * fy + fz * fz)
         inv = 1.0 / np.maximum(norm, 1e-9)
-        zx, zy, zz = fx * inv, fy * inv, fz * inv
-        yaw = setpoint[:, 0, 3]
+        vecs = self._vecs  # (3 components, 5 vectors, n): x_d, y_d, z_d, R_d omega_r, F
+        zx, zy, zz = np.multiply(force, inv, out=vecs[:, 2])
+        yaw = sp[0, 3]
         c, s = np.cos(yaw), np.sin(yaw)
         # y_d = normalize(z_d x [cos yaw, sin yaw, 0]), x_d = y_d x z_d
         yx, yy, yz = -zz * s, zz * c, zx * s - zy * c
         inv_y = 1.0 / np.maximum(np.sqrt(yx * yx + yy * yy + yz * yz), 1e-9)
-        yx *= inv_y
-        yy *= inv_y
-        yz *= inv_y
-        xx, xy, xz = yy * zz - yz * zy, yz * zx - yx * zz, yx * zy - yy * zx
-        rd_t = np.array([[xx, xy, xz], [yx, yy, yz], [zx, zy, zz]])  # (3 axes, 3, n)
-        self._rd_t = np.ascontiguousarray(rd_t.transpose(2, 0, 1))  # R_d^T per drone
+        yx = np.multiply(yx, inv_y, out=vecs[0, 1])
+        yy = np.multiply(yy, inv_y, out=vecs[1, 1])
+        yz = np.multiply(yz, inv_y, out=vecs[2, 1])
+        xx = np.subtract(yy * zz, yz * zy, out=vecs[0, 0])
+        xy = np.subtract(yz * zx, yx * zz, out=vecs[1, 0])
+        xz = np.subtract(yx * zy, yy * zx, out=vecs[2, 0])
         # feed-forward rates: h = m (j - (z.j) z) / |F|; as z_d is orthogonal to x_d, y_d,
         # h . y_d = m (j . y_d) / |F| and h . x_d = m (j . x_d) / |F|
-        jx, jy, jz = setpoint[:, 3, :3].T
-        scale = self.mass[:, 0] * inv
-        om = self.omega_ref
-        om[:, 0] = -(jx * yx + jy * yy + jz * yz) * scale
-        om[:, 1] = (jx * xx + jy * xy + jz * xz) * scale
-        om[:, 2] = setpoint[:, 1, 3] * zz
-        self._attitude_map(rd_t, fx, fy, fz)
+        jx, jy, jz = sp[3, :3]
+        scale = self._mass * inv
+        om = self.omega_ref_rows
+        om[0] = -(jx * yx + jy * yy + jz * yz) * scale
+        om[1] = (jx * xx + jy * xy + jz * xz) * scale
+        om[2] = sp[1, 3] * zz
+        self._attitude_map()
 
-    def _attitude_map(self, rd_t: np.ndarray, fx, fy, fz) -> None:
+    def _attitude_map(self) -> None:
         """Per-drone linear maps from the q q^T features to the 500 Hz quantities.
 
         With R_d and F fixed between position updates, e_R, R^T R_d omega_r,
         T = F . z_B (5.14)-(5.19) and z_B . z_G are all linear in R, hence in
         the ten q q^T features: W (8, 10, n) holds those maps.
         """
-        om = self.omega_ref.T  # (3, n)
-        x_d, y_d, z_d = rd_t  # each (3 components, n)
-        u = x_d * om[0] + y_d * om[1] + z_d * om[2]  # R_d omega_r, world frame
-        vecs = np.stack([x_d, y_d, z_d, u, np.stack([fx, fy, fz])])  # (5, 3, n)
-        # p[j, f, v, n] = sum_k C[j, k, f] vecs[v, k, n] = vecs_v . (column j of R_f)
-        p = np.tensordot(_R_COLUMNS, vecs, axes=([1], [1]))
+        vecs, om = self._vecs, self.omega_ref_rows
+        np.multiply(vecs[:, 0], om[0], out=vecs[:, 3])  # u = R_d omega_r, world frame
+        vecs[:, 3] += vecs[:, 1] * om[1]
+        vecs[:, 3] += vecs[:, 2] * om[2]
+        vecs[:, 4] = self.force_rows
+        # p[j, f, v, n] = sum_k C[j, k, f] vecs[k, v, n] = vecs_v . (column j of R_f)
+        p = np.dot(_R_COLUMNS_2D, vecs.reshape(3, -1)).reshape(3, 10, 5, self.count)
         w = self._w
         np.subtract(p[1, :, 2], p[2, :, 1], out=w[0])  # vee(R_d^T R - R^T R_d)
         np.subtract(p[2, :, 0], p[0, :, 2], out=w[1])
         np.subtract(p[0, :, 1], p[1, :, 0], out=w[2])
         w[3:6] = p[:, :, 3]  # R^T (R_d omega_r)
         w[6] = p[2, :, 4]  # F . R e_z
+
+    @property
+    def i_error(self) -> np.ndarray:
+        """Position integral (n, 3) m s (ctrlMel.i_err_x..z)."""
+        return self.i_error_rows.T
+
+    @property
+    def force(self) -> np.ndarray:
+        """Desired force F of (5.14), (n, 3) N."""
+        return self.force_rows.T
+
+    @property
+    def omega_ref(self) -> np.ndarray:
+        """Feed-forward body rates (n, 3) rad/s."""
+        return self.omega_ref_rows.T
+
+    @property
+    def desired_rotation(self) -> np.ndarray:
+        """R_d (n, 3, 3): columns x_d, y_d, z_d."""
+        return self._vecs[:, 0:3].transpose(2, 0, 1)
 
     def update_attitude_rows(self, qq: np.ndarray, gyro: np.ndarray, dt: float
                              ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -260,11 +289,6 @@ class GeometricController:
         return self.i_error_m_rows.T
 
     @property
-    def desired_rotation(self) -> np.ndarray:
-        """R_d (n, 3, 3): columns x_d, y_d, z_d."""
-        return self._rd_t.transpose(0, 2, 1)
-
-    @property
     def cmd_thrust(self) -> np.ndarray:
         """ctrlMel.cmd_thrust: collective thrust command, PWM units."""
         return self.thrust_n * self.params["ctrlMel.massThrust"]
@@ -281,6 +305,7 @@ def _rotation_columns() -> np.ndarray:
 
 
 _R_COLUMNS = _rotation_columns()
+_R_COLUMNS_2D = _R_COLUMNS.transpose(0, 2, 1).reshape(30, 3).copy()  # rows (j, f), columns k
 
 
 class CascadedPID:
