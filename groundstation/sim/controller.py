@@ -5,7 +5,7 @@
 controller (``ctrlMel.*``); `CascadedPID` is the firmware's default cascade
 (``posCtlPid``/``velCtlPid`` -> ``pid_attitude`` -> ``pid_rate``) in a compact
 form.  Both run their position part at the planner rate (100 Hz) and their
-attitude part at 500 Hz, and hand (thrust N, torque N m) to `mix`, which applies
+attitude part at 500 Hz, and hand (thrust N, torque N m) to `Mixer`, which applies
 the saturations of thesis 5.1 ((5.2), (5.3)) and inverts the × mixer (2.11).
 
 Unit conversion of the firmware gains
@@ -98,9 +98,10 @@ class GeometricController:
     from the yaw reference, and the feed-forward body rates of the flat
     outputs (thesis 3.2; Mellinger and Kumar 2011):
     h = m (j - (z_d . j) z_d) / |F|, omega_r = (-h . y_d, h . x_d, yaw' z_G . z_d).
-    Attitude part (`update_attitude`, 500 Hz): T = F . z_B (5.14), e_R and
+    Attitude part (`update_attitude_rows`, 500 Hz): T = F . z_B (5.14), e_R and
     e_omega = R^T R_d omega_r - omega ((5.16), (5.19)), torque (5.20) plus the
-    firmware's attitude integral and rate-derivative terms.  No feed-forward
+    firmware's attitude integral and rate-derivative terms, all evaluated as
+    per-drone linear maps of the attitude's q q^T features.  No feed-forward
     torque tau_r of (5.21) (the firmware has none either).
     """
 
