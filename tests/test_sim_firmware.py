@@ -17,7 +17,7 @@ from cflib.crazyflie.toc import Toc as CflibToc
 from cflib.crazyflie.toc import TocFetcher
 from cflib.crazyflie.toccache import TocCache
 from cflib.crtp.crtpstack import CRTPPacket, CRTPPort
-from hypothesis import given
+from hypothesis import given, settings
 from hypothesis import strategies as st
 from test_sim_firmware_support import CflibPump, FakeSwarm
 
@@ -603,3 +603,26 @@ def test_packet_sequences_never_raise(packets):
             assert len(payload) <= crtp.MAX_DATA
         swarm.time += 0.01
         fw.poll(0)
+
+
+_FLIGHT_PACKETS = st.one_of(
+    st.tuples(st.just(0x8C), st.sampled_from([0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 12, 13]),
+              st.binary(min_size=0, max_size=28)).map(lambda t: (t[0], bytes([t[1]]) + t[2])),
+    st.tuples(st.sampled_from([0x6C, 0x6D, 0x7C, 0x7D, 0x3C, 0x9D]), st.binary(max_size=30)),
+    st.tuples(st.just(0x7C), st.tuples(st.just(7), st.floats(width=32), st.floats(width=32),
+                                       st.floats(width=32), st.floats(width=32))
+              .map(lambda t: struct.pack("<Bffff", *t))),
+)
+
+
+@settings(max_examples=25)
+@given(st.lists(_FLIGHT_PACKETS, max_size=12))
+def test_fuzzed_flight_commands_leave_the_real_physics_finite(packets):
+    from groundstation.sim.swarm import SimSwarm
+
+    swarm = SimSwarm(2, require_arming=False)
+    fw = SimFirmware(swarm, boot_offsets_ms=[0, 0], banner=False)
+    for header, data in packets:
+        fw._dispatch(0, header, data[: crtp.MAX_DATA])
+        swarm.step(0.01)
+    assert np.all(np.isfinite(swarm.truth_position))

@@ -10,7 +10,8 @@ unknown command, a trajectory id above 30, a compressed trajectory started with
 a time scale other than 1 or reversed, or trajectory bytes that do not decode.
 Spiral (11) and go_to's linear flag are not simulated (spiral answers
 ``ENOEXEC``; go_to is always the smooth polynomial).  Packets too short for
-their command answer ``EINVAL`` and do nothing.
+their command, or carrying a NaN or infinite float, answer ``EINVAL`` and do
+nothing (the firmware would fly the garbage).
 
 Trajectories are decoded from the drone's own trajectory memory at start time,
 so what flies is what was uploaded: poly4d via ``trajectories.packing``
@@ -118,6 +119,8 @@ class HighLevelCommander:
         if len(body) < size:
             return crtp.EINVAL
         args = struct.unpack(fmt, body[:size])
+        if not all(math.isfinite(a) for a in args if isinstance(a, float)):
+            return crtp.EINVAL  # NaN/inf would poison the simulated planner
         handler = getattr(self, f"_cmd_{command}")
         return handler(index, *args)
 

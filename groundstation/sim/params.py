@@ -3,11 +3,14 @@
 Channels: 0 TOC (info, item), 1 read, 2 write, 3 misc (set by name, extended
 type, persistent store/state/clear, default value).  Replies follow the
 firmware's param task byte for byte, including its silences: a write to a
-read-only parameter and unknown TOC commands get no answer.
+read-only parameter and unknown TOC commands get no answer.  A write answers
+with the value the swarm kept (the firmware echoes the written bytes; they
+differ only when the swarm clamps, or for NaN/inf, which are not stored).
 """
 
 from __future__ import annotations
 
+import math
 import struct
 
 from groundstation.sim import crtp
@@ -90,8 +93,11 @@ class ParamService:
         return _reply(READ_CH, data[:2] + b"\0" + self.value_bytes(index, entry))
 
     def _set(self, index: int, entry: TocEntry, raw: bytes) -> None:
+        value = decode_value(entry.ctype, raw)
+        if not math.isfinite(value):
+            return  # NaN/inf would poison the simulation; the reply shows the kept value
         try:
-            self.swarm.set_param(index, entry.complete_name, decode_value(entry.ctype, raw))
+            self.swarm.set_param(index, entry.complete_name, value)
         except ValueError:
             pass  # the swarm refused the value; the reply carries what it kept
 

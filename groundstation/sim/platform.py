@@ -15,8 +15,8 @@ Supervisor: channel 0 answers state queries (the bitfield and single bits) with
 
 Localization: external position (channel 0, ``<fff``), external pose (channel 1
 type 8, ``<7f`` position then qx, qy, qz, qw) and the deprecated emergency stop
-(channel 1 type 3).  Packed external positions (by radio address) and range and
-Lighthouse traffic are not simulated.
+(channel 1 type 3); non-finite values are dropped.  Packed external positions
+(by radio address) and range and Lighthouse traffic are not simulated.
 
 Commanders: the generic stop setpoint (port 7 channel 0 type 0) and an RPYT
 setpoint with zero thrust (what cflib's ``close_link`` sends on port 3) cut the
@@ -233,10 +233,14 @@ def localization(state: SupervisorState, index: int, channel: int, data: bytes) 
     """External position / pose and the deprecated emergency stop (no replies)."""
     swarm = state.swarm
     if channel == EXT_POSITION_CH and len(data) >= 12:
-        swarm.external_position(index, np.array(struct.unpack_from("<fff", data), dtype=float))
+        position = np.array(struct.unpack_from("<fff", data), dtype=float)
+        if np.all(np.isfinite(position)):
+            swarm.external_position(index, position)
     elif channel == GENERIC_CH and data:
         if data[0] == LOC_EXT_POSE and len(data) >= 29:
             values = struct.unpack_from("<7f", data, 1)
+            if not np.all(np.isfinite(values)):
+                return
             qx, qy, qz, qw = values[3:]
             swarm.external_position(index, np.array(values[:3], dtype=float),
                                     np.array([qw, qx, qy, qz], dtype=float))
@@ -256,7 +260,8 @@ def _position_setpoint(swarm: object, index: int, data: bytes) -> None:
     hold = getattr(swarm, "set_position_setpoint", None)
     if hold is not None and len(data) >= 17:
         x, y, z, yaw_deg = struct.unpack_from("<4f", data, 1)
-        swarm.set_position_setpoint(index, (x, y, z), float(np.radians(yaw_deg)))
+        if np.all(np.isfinite([x, y, z, yaw_deg])):
+            swarm.set_position_setpoint(index, (x, y, z), float(np.radians(yaw_deg)))
 
 
 def commander(swarm: object, index: int, port: int, channel: int, data: bytes) -> None:
