@@ -626,3 +626,24 @@ def test_fuzzed_flight_commands_leave_the_real_physics_finite(packets):
         fw._dispatch(0, header, data[: crtp.MAX_DATA])
         swarm.step(0.01)
     assert np.all(np.isfinite(swarm.truth_position))
+
+
+def test_reboot_keeps_persistent_values_and_forgets_ram(fw, swarm):
+    ids = toc_ids(fw, ["ctrlMel.kp_xy", "ctrlMel.massThrust"])
+    kp, mass = ids["ctrlMel.kp_xy"], ids["ctrlMel.massThrust"]
+    send(fw, CRTPPort.PARAM, 2, struct.pack("<Hf", kp, 0.9), index=1)
+    send(fw, CRTPPort.PARAM, 3, struct.pack("<BH", 3, kp), index=1)  # store kp only
+    send(fw, CRTPPort.PARAM, 2, struct.pack("<Hf", mass, 1000.0), index=1)
+    write_chunks(fw, 1, 1, 0, b"\x11" * 48)
+    hl(fw, struct.pack("<BBBBIB", 6, 0, 1, 0, 0, 1), 1)
+    log_control(fw, bytes([6, 1]) + var(fw, "pm.vbat"), 1)
+    swarm.time = 12.345
+    for name in ("ctrlMel.kp_xy", "ctrlMel.massThrust"):  # what a swarm reboot does
+        swarm.values[name][1] = next(s.default for s in PARAMS if s.name == name)
+    fw.reboot(1)
+    assert swarm.param(1, "ctrlMel.kp_xy") == pytest.approx(0.9)  # restored from storage
+    assert swarm.param(1, "ctrlMel.massThrust") == 132000.0  # not stored: default
+    assert not any(fw.memory.trajectory[1]) and 1 not in fw.hl.definitions
+    assert fw.logs[1].blocks == {} and fw.drone_time_ms(1) == 0
+    assert fw.drone_time_ms(0) == BOOT[0] + 12345
+    assert fw.poll(1)[0][0] == 0x0C  # boot banner again

@@ -79,6 +79,28 @@ class SimFirmware:
         # the epsilon keeps sums of clock steps (0.002 + 0.002 + ...) on their millisecond
         return self._boot[index] + int(self.swarm.time * 1000.0 + 1e-3)
 
+    def reboot(self, index: int) -> None:
+        """Restart drone ``index``: RAM is lost (log blocks, trajectory memory and
+        definitions, lock), the swarm reboots (``swarm.reboot`` when it has one),
+        then persistent parameters stored with ``persistent_store`` are applied as
+        the firmware does at boot.  Its clock restarts from 0 ms now.
+        """
+        reboot = getattr(self.swarm, "reboot", None)
+        if reboot is not None:
+            reboot(index)
+        self.logs[index] = LogService(self.log_toc)
+        self.memory.trajectory[index][:] = bytes(len(self.memory.trajectory[index]))
+        self.hl.definitions.pop(index, None)
+        self.supervisor.locked[index] = False
+        self.supervisor.armed[index] = False
+        self._boot[index] = -int(self.swarm.time * 1000.0 + 1e-3)
+        self.boot_offsets_ms[index] = self._boot[index]
+        for ident, raw in self.params.stored.get(index, {}).items():
+            entry = self.param_toc.get(ident)
+            if entry is not None:
+                self.params.apply(index, entry, raw)
+        self._banner_pending[index] = True
+
     # incoming ------------------------------------------------------------
     def receive(self, index: int, header: int, data: bytes) -> list[crtp.Packet]:
         """Immediate replies of drone ``index`` to one CRTP packet."""

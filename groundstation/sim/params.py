@@ -92,6 +92,10 @@ class ParamService:
             return _reply(READ_CH, data[:2] + bytes([crtp.ENOENT]))
         return _reply(READ_CH, data[:2] + b"\0" + self.value_bytes(index, entry))
 
+    def apply(self, index: int, entry: TocEntry, raw: bytes) -> None:
+        """Set a parameter of drone ``index`` from its C bytes (as a write does)."""
+        self._set(index, entry, raw)
+
     def _set(self, index: int, entry: TocEntry, raw: bytes) -> None:
         value = decode_value(entry.ctype, raw)
         if not math.isfinite(value):
