@@ -10,7 +10,17 @@ Thread safety is the transport's job.
 
 Port map (DESIGN §4): console 0, param 2, commander 3, mem 4, log 5,
 localization 6, generic setpoint 7, high-level commander 8, supervisor 9,
-platform 13, link 15.
+platform 13, link 15.  Each service module documents its bytes and where the
+simulator departs from the firmware; in short: NaN/inf commands and parameter
+values are refused, raw-memory log variables, packed external positions,
+spiral, go_to's linear mode, the emergency-stop watchdog and low-level
+attitude/velocity setpoints are not simulated, unknown memory ids answer EIO
+(the firmware asserts), and closing a cflib link (a zero-thrust setpoint) cuts
+the motors exactly as on a real Crazyflie.
+
+Other modules may read ``memory.trajectory[i]`` (each drone's 4096 bytes),
+``hl.definitions[i]`` (its define_trajectory records), ``param_toc`` /
+``log_toc`` and ``logs[i].blocks``.
 """
 
 from __future__ import annotations
