@@ -1,8 +1,8 @@
 """Write packed trajectories into each drone's trajectory memory, verified (DESIGN.md §1, §4).
 
 Per drone: lay its trajectories out in the 4096-byte memory (`trajectories.packing.layout`),
-then, block by block through cflib's memory API (``cf.mem.read`` / ``cf.mem.write``,
-which split into 24-byte packets):
+then, one 24-byte radio packet at a time through cflib's memory API (``cf.mem.read`` /
+``cf.mem.write``):
 
 1. compare: read the memory from address 0 while it matches the image; when it
    all matches the write is *skipped*;
@@ -14,9 +14,12 @@ which split into 24-byte packets):
    terminator), so a shorter trajectory never runs into stale pieces.
 
 cflib waits forever for a missing memory ack, so every request here waits on an
-`Event` with a timeout, and a timed-out request is withdrawn from cflib's queues
-(its resend timer cancelled) before it is retried.  Drones upload in parallel
-threads; progress (bytes, speed, retries) is a rich bar per drone on stderr.
+`Event` with a timeout that follows the measured round trip (3x the smoothed
+round trip, doubled after a loss, between `MIN_TIMEOUT` and ``block_timeout``),
+and a timed-out request is withdrawn from cflib's queues (its resend timer
+cancelled) before it is retried; writes are idempotent, so a duplicate is harmless.
+Drones upload in parallel threads; progress (bytes, speed, retries) is a rich bar
+per drone on stderr.
 """
 
 from __future__ import annotations
@@ -38,10 +41,11 @@ from trajectories.packing import (
 )
 from trajectories.polynomial import PiecewisePolynomial
 
-BLOCK_SIZE = 240  # bytes per timed request: 10 radio packets of 24 bytes
-BLOCK_TIMEOUT = 2.0  # s for one block (cflib resends a lost memory packet after 1 s)
-RETRIES = 3  # extra attempts per block before the drone fails
-DEFINE_REPEATS = 2  # define_trajectory has no ack; it is idempotent, so send it twice
+BLOCK_SIZE = 24  # bytes per timed request: one radio packet (cflib's memory chunk)
+BLOCK_TIMEOUT = 0.5  # s, longest wait for one request (cflib itself resends after 1 s)
+MIN_TIMEOUT = 0.03  # s, shortest: the timeout adapts to the measured round trip
+RETRIES = 10  # extra attempts per request before the drone fails
+DEFINE_REPEATS = 3  # define_trajectory has no ack (only the radio's); idempotent: send 3 copies
 FIRST_TRAJECTORY_ID = 1
 _MEM_PORT = 4
 _HEADER_READ = (_MEM_PORT << 4) | (3 << 2) | 1
@@ -96,10 +100,13 @@ class UploadResult:
 class TimedMemory:
     """cflib memory requests on one drone's trajectory memory, each with a timeout."""
 
-    def __init__(self, cf, memory, name: str) -> None:
+    def __init__(self, cf, memory, name: str, max_timeout: float = BLOCK_TIMEOUT) -> None:
         self._cf = cf
         self._memory = memory
         self.name = name
+        self.max_timeout = max_timeout
+        self.timeout = max_timeout  # current request timeout, s
+        self._srtt: float | None = None  # smoothed round trip, s
         self._event = threading.Event()
         self._expect: tuple[str, int] | None = None
         self._outcome: tuple[bool, bytes] = (False, b"")
@@ -110,12 +117,12 @@ class TimedMemory:
         handler.mem_read_failed_cb.add_callback(self._read_failed)
 
     @classmethod
-    def of(cls, scf, name: str) -> TimedMemory:
+    def of(cls, scf, name: str, max_timeout: float = BLOCK_TIMEOUT) -> TimedMemory:
         memories = scf.cf.mem.get_mems(MemoryElement.TYPE_TRAJ)
         if not memories:
             raise UploadError(f"{name}: no trajectory memory (firmware without the high-level "
                               "commander?)")
-        return cls(scf.cf, memories[0], name)
+        return cls(scf.cf, memories[0], name, max_timeout)
 
     @property
     def size(self) -> int:
@@ -139,7 +146,16 @@ class TimedMemory:
             self._event.set()
 
     def _written(self, mem, addr):
+        if mem.id == self._memory.id:
+            self._forget_empty_queue()
         self._finish("write", mem, addr, True)
+
+    def _forget_empty_queue(self) -> None:
+        """cflib 0.1.x indexes an empty write queue when a duplicate ack arrives; drop it."""
+        handler = self._cf.mem
+        with handler._write_requests_lock:
+            if not handler._write_requests.get(self._memory.id, True):
+                del handler._write_requests[self._memory.id]
 
     def _write_failed(self, mem, addr):
         self._finish("write", mem, addr, False)
@@ -150,32 +166,37 @@ class TimedMemory:
     def _read_failed(self, mem, addr, data=b""):
         self._finish("read", mem, addr, False)
 
-    def _request(self, kind: str, addr: int, start: Callable[[], object], timeout: float) -> bytes:
+    def _request(self, kind: str, addr: int, start: Callable[[], object]) -> bytes:
+        """One request; the timeout tracks the round trip (TCP-like: 3 srtt, doubled on loss)."""
         self._event.clear()
         self._expect = (kind, addr)
+        timeout = self.timeout
+        began = time.monotonic()
         start()
         finished = self._event.wait(timeout)
         self._expect = None
-        if not finished:
+        if finished:
+            rtt = time.monotonic() - began
+            self._srtt = rtt if self._srtt is None else 0.875 * self._srtt + 0.125 * rtt
+            self.timeout = min(self.max_timeout, max(MIN_TIMEOUT, 3.0 * self._srtt + 0.01))
+        else:
+            self.timeout = min(self.max_timeout, 2.0 * timeout)
             self._withdraw()
-            raise TimeoutError(f"{self.name}: memory {kind} at {addr} not acknowledged within "
-                               f"{timeout:g} s")
+            raise TimeoutError(f"memory {kind} at {addr} not acknowledged within {timeout:g} s")
         ok, data = self._outcome
         if not ok:
             self._withdraw()
-            raise OSError(f"{self.name}: memory {kind} at {addr} refused by the drone")
+            raise OSError(f"memory {kind} at {addr} refused by the drone")
         return data
 
-    def write(self, addr: int, data: bytes, timeout: float = BLOCK_TIMEOUT) -> None:
+    def write(self, addr: int, data: bytes) -> None:
         self._request("write", addr,
-                      lambda: self._cf.mem.write(self._memory, addr, data, flush_queue=True),
-                      timeout)
+                      lambda: self._cf.mem.write(self._memory, addr, data, flush_queue=True))
 
-    def read(self, addr: int, length: int, timeout: float = BLOCK_TIMEOUT) -> bytes:
-        data = self._request("read", addr,
-                             lambda: self._cf.mem.read(self._memory, addr, length), timeout)
+    def read(self, addr: int, length: int) -> bytes:
+        data = self._request("read", addr, lambda: self._cf.mem.read(self._memory, addr, length))
         if len(data) != length:
-            raise OSError(f"{self.name}: read {len(data)} of {length} bytes at {addr}")
+            raise OSError(f"read {len(data)} of {length} bytes at {addr}")
         return data
 
     def _withdraw(self) -> None:
@@ -223,11 +244,13 @@ def upload_drone(
     result = UploadResult(name=name)
     memory = None
     try:
-        memory = TimedMemory.of(scf, name)
+        memory = TimedMemory.of(scf, name, block_timeout)
         image, definitions = plan_memory(items, memory.size, first_id)
         result.bytes = len(image)
-        _transfer(memory, image, result, retries, block_timeout, progress)
+        _transfer(memory, image, result, retries, progress)
         _define(scf.cf.high_level_commander, definitions)
+        # barrier: on an in-order link the defines are applied once this read is answered
+        _attempt(memory, result, retries, lambda: memory.read(0, 1))
         result.definitions = definitions
         result.verified = True
     except PackingError as exc:
@@ -246,13 +269,12 @@ def _blocks(size: int, start: int = 0) -> list[tuple[int, int]]:
 
 
 def _transfer(memory: TimedMemory, image: bytes, result: UploadResult, retries: int,
-              timeout: float, progress) -> None:
+              progress) -> None:
     total = len(image)
     report = progress or (lambda *a: None)
     first_diff = total
     for a, b in _blocks(total):  # 1. compare while equal
-        current = _attempt(memory, result, retries, lambda a=a, b=b: memory.read(a, b - a,
-                                                                                  timeout))
+        current = _attempt(memory, result, retries, lambda a=a, b=b: memory.read(a, b - a))
         if current != image[a:b]:
             first_diff = a
             break
@@ -265,9 +287,9 @@ def _transfer(memory: TimedMemory, image: bytes, result: UploadResult, retries: 
         chunk = image[a:b]
 
         def write_and_check(a=a, chunk=chunk) -> None:
-            memory.write(a, chunk, timeout)
-            if memory.read(a, len(chunk), timeout) != chunk:
-                raise OSError(f"{memory.name}: block at {a} reads back different")
+            memory.write(a, chunk)
+            if memory.read(a, len(chunk)) != chunk:
+                raise OSError(f"block at {a} reads back different")
 
         _attempt(memory, result, retries, write_and_check)
         result.written += b - a
