@@ -319,13 +319,13 @@ class RigidBodies:
         """The floor z = 0 holds the drones: no sinking; on contact they stop and sit level."""
         e = self.ext
         below = e[2] < 0.0
-        impact = np.where(below, np.minimum(e[5], 0.0), 0.0)
-        idx = np.flatnonzero(below)
-        e[2, idx] = 0.0
-        e[3:6, idx] = 0.0
-        e[10:13, idx] = 0.0
-        w, x, y, z = e[6:10, idx]
-        yaw = np.arctan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
-        e[6:10, idx] = quat_from_yaw(yaw).T
-        self._out[3:6, idx] = 0.0
+        impact = np.minimum(e[5], 0.0) * below
+        e[2:6, below] = 0.0  # z and velocity
+        e[10:13, below] = 0.0
+        self._out[3:6, below] = 0.0
+        if np.logical_or.reduce(e[7:9, below] != 0.0, axis=None):  # tilted: level, keep yaw
+            idx = np.flatnonzero(below)
+            w, x, y, z = e[6:10, idx]
+            yaw = np.arctan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
+            e[6:10, idx] = quat_from_yaw(yaw).T
         return impact
