@@ -378,6 +378,8 @@ def connect_all(
         raise ValueError(f"duplicate drone names in {names}")
     init_cflib()
     cache = str(toc_cache_dir() if cache_dir is None else cache_dir) or None
+    if cache:  # cflib's TocCache races on makedirs when drones connect in parallel
+        os.makedirs(cache, exist_ok=True)
     deadline = time.monotonic() + timeout
     links: dict[str, TimedSyncCrazyflie] = {}
     errors: dict[str, str] = {}

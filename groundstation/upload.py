@@ -43,7 +43,7 @@ from trajectories.polynomial import PiecewisePolynomial
 
 BLOCK_SIZE = 24  # bytes per timed request: one radio packet (cflib's memory chunk)
 BLOCK_TIMEOUT = 0.5  # s, longest wait for one request (cflib itself resends after 1 s)
-MIN_TIMEOUT = 0.03  # s, shortest: the timeout adapts to the measured round trip
+MIN_TIMEOUT = 0.1  # s, shortest: the timeout adapts to the measured round trip
 RETRIES = 10  # extra attempts per request before the drone fails
 DEFINE_REPEATS = 3  # define_trajectory has no ack (only the radio's); idempotent: send 3 copies
 FIRST_TRAJECTORY_ID = 1

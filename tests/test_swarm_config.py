@@ -141,3 +141,73 @@ def test_connect_reports_each_failed_drone_without_hanging(tmp_path):
 def test_connect_refuses_duplicate_names():
     with pytest.raises(ValueError, match="duplicate"):
         connect_all([SwarmDrone("a", "sim://0"), SwarmDrone("a", "sim://1")], timeout=math.inf)
+
+
+# ------------------------------------------------------------------ with the simulator
+
+
+def test_sim_swarm_connects_with_a_toc_cache_and_closes(tmp_path):
+    from groundstation.sim import link
+    from groundstation.swarm import sim_swarm
+
+    positions = [[0.0, 0.0, 0.0], [0.5, 0.0, 0.0]]
+    with sim_swarm(2, initial_positions=positions, speed=math.inf) as swarm:
+        assert swarm.names == ["cf1", "cf2"] and swarm.uris == ["sim://0", "sim://1"]
+        assert swarm["cf2"].initial_position == pytest.approx((0.5, 0.0, 0.0), abs=1e-6)
+        cache = tmp_path / "toc"
+        with connect_all(swarm, timeout=30, cache_dir=str(cache)) as links:
+            assert set(links) == {"cf1", "cf2"} and all(links[n].is_link_open() for n in links)
+            assert links["cf1"].cf.param.get_value("hlCommander.groupmask") is not None
+        cached = sorted(p.name for p in cache.glob("*.json"))
+        assert cached  # log and param TOCs, keyed by their CRC
+        with connect_all(swarm, timeout=30, cache_dir=str(cache)) as links:
+            assert len(links) == 2
+        assert sorted(p.name for p in cache.glob("*.json")) == cached
+        with pytest.raises(ConnectError, match="cf3"):
+            connect_all([SwarmDrone("cf3", "sim://7")], timeout=5, cache_dir=str(cache))
+    assert link.current() is None or link.current().closed
+
+
+def plan_file(tmp_path, names, n_pieces=2):
+    import json
+
+    import numpy as np
+
+    from trajectories.polynomial import rest_to_rest
+
+    drones = []
+    for k, name in enumerate(names):
+        a, b = np.array([k * 0.5, 0, 0.5, 0]), np.array([k * 0.5, 1, 1, 0])
+        traj = rest_to_rest(a, b, 1.5)
+        for _ in range(n_pieces - 1):
+            a, b = b, a
+            traj = traj.concatenate(rest_to_rest(a, b, 1.5))
+        drones.append({"name": name, "pieces": traj.to_plan_pieces()})
+    path = tmp_path / "plan.json"
+    path.write_text(json.dumps({"format": "cf-plan/1", "drones": drones}))
+    return path
+
+
+def test_cf_upload_on_simulated_drones(tmp_path):
+    import json
+
+    from groundstation.cli import main
+
+    runner = CliRunner()
+    plan = plan_file(tmp_path, ["cf1", "cf2"], n_pieces=3)
+    ok = runner.invoke(main, ["upload", str(plan), "--sim", "2", "--sim-speed", "0", "--json",
+                              "--format", "compressed"])
+    assert ok.exit_code == 0, ok.output
+    document = json.loads(ok.stdout)
+    assert document["ok"] and [d["name"] for d in document["drones"]] == ["cf1", "cf2"]
+    assert all(d["verified"] and d["trajectories"][0]["format"] == "compressed"
+               for d in document["drones"])
+    missing = runner.invoke(main, ["upload", str(plan_file(tmp_path, ["cf1", "cf9"])),
+                                   "--sim", "2", "--sim-speed", "0"])
+    assert missing.exit_code == 2 and "cf9" in missing.output
+    too_long = runner.invoke(main, ["upload", str(plan_file(tmp_path, ["cf1"], 32)),
+                                    "--sim", "1", "--format", "poly4d"])
+    assert too_long.exit_code == 2 and "at most 31 pieces" in too_long.output
+    (tmp_path / "bad.json").write_text("{")
+    bad = runner.invoke(main, ["upload", str(tmp_path / "bad.json"), "--sim", "1"])
+    assert bad.exit_code == 2 and "not valid JSON" in bad.output
