@@ -137,7 +137,7 @@ class SimFirmware:
         if port == crtp.PORT_MEM:
             return self.memory.handle(index, channel, data)
         if port == crtp.PORT_SETPOINT_HL:
-            return self.hl.handle(index, data)
+            return self.hl.handle(index, data, channel)
         if port == crtp.PORT_SUPERVISOR:
             return platform.supervisor(self.supervisor, index, channel, data)
         if port == crtp.PORT_LOCALIZATION:

@@ -102,13 +102,13 @@ class HighLevelCommander:
         self.memory_of = memory_of
         self.definitions: dict[int, dict[int, TrajectoryDefinition]] = {}
 
-    def handle(self, index: int, data: bytes) -> list[crtp.Packet]:
-        """Reply of drone ``index`` to one high-level commander packet."""
+    def handle(self, index: int, data: bytes, channel: int = 0) -> list[crtp.Packet]:
+        """Reply of drone ``index`` to one high-level commander packet (same header)."""
         if not data:
             return []
         result = self.execute(index, data[0], data[1:])
         head = (bytes(data[:3]) + b"\0\0")[:3]
-        return [crtp.packet(crtp.PORT_SETPOINT_HL, 0, head + bytes([result & 0xFF]))]
+        return [crtp.packet(crtp.PORT_SETPOINT_HL, channel, head + bytes([result & 0xFF]))]
 
     def execute(self, index: int, command: int, body: bytes) -> int:
         """Run one command on drone ``index``: errno (0 also when not in the group)."""
