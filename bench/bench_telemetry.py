@@ -95,12 +95,12 @@ def bench_recording(seconds: float) -> list[tuple]:
             wall, cpu, n = _feed(rec, seconds, paced)
             size = os.path.getsize(os.path.join(tmp, "r.mcap"))
             rows.append((label, "recorder (queue, zstd)", rec.stats.messages / wall, cpu / wall,
-                         size / 1e6))
+                         cpu / rec.stats.messages * 1e6, size / 1e6))
             base = Baseline(os.path.join(tmp, "b.mcap"))
             wall_b, cpu_b, _ = _feed(base, seconds, paced)
             size_b = os.path.getsize(os.path.join(tmp, "b.mcap"))
             rows.append((label, "baseline (no queue, raw)", base.messages / wall_b,
-                         cpu_b / wall_b, size_b / 1e6))
+                         cpu_b / wall_b, cpu_b / base.messages * 1e6, size_b / 1e6))
     return rows
 
 
@@ -157,15 +157,18 @@ def main() -> None:
 
     print(f"Recording: {len(DRONES)} drones × {RATE} Hz state (+ /tf), "
           f"{args.seconds:.0f} s of drone time")
-    print(f"{'mode':<10} {'writer':<26} {'msg/s':>10} {'CPU share':>10} {'MB':>7}")
+    print(f"{'mode':<10} {'writer':<26} {'msg/s':>10} {'CPU share':>10} {'CPU µs/msg':>11} "
+          f"{'MB':>7}")
     rows = bench_recording(args.seconds)
-    for mode, name, rate, share, mb in rows:
-        print(f"{mode:<10} {name:<26} {rate:>10.0f} {share * 100:>9.1f}% {mb:>7.2f}")
+    for mode, name, rate, share, per_msg, mb in rows:
+        print(f"{mode:<10} {name:<26} {rate:>10.0f} {share * 100:>9.1f}% {per_msg:>11.1f} "
+              f"{mb:>7.2f}")
     rt, flat = rows[0], rows[2]
-    print(f"real time needs {len(DRONES) * RATE * 2} msg/s: recorder CPU share "
-          f"{rt[3] * 100:.1f} % (target < 20 %); flat-out headroom "
-          f"{flat[2] / (len(DRONES) * RATE * 2):.1f}× real time; baseline/recorder flat-out "
-          f"speed {rows[3][2] / flat[2]:.2f}×")
+    need = len(DRONES) * RATE * 2
+    print(f"real time needs {need} msg/s: recorder CPU share {rt[3] * 100:.1f} % (target "
+          f"< 20 %); CPU cost flat out {flat[4]:.1f} µs/msg = {flat[4] * need / 1e4:.1f} % of a "
+          f"core at real time; recorder/baseline CPU per message {flat[4] / rows[3][4]:.2f}×; "
+          f"file {rows[3][5] / flat[5]:.1f}× smaller")
     print()
     messages, mb, gen, wall, cpu = bench_summary(args.summary_minutes, args.rate)
     print(f"Summary: {args.summary_minutes:.0f}-minute log, {len(DRONES)} drones, state + truth "

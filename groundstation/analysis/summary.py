@@ -84,11 +84,32 @@ def _seconds(flight: Flight, data: TopicData) -> np.ndarray:
     return (data.log_time - flight.start_ns) / 1e9
 
 
+_KINDS = ("takeoff", "start", "land", "stop", "fault")
+
+
+def _kind(event: dict) -> tuple[str, str]:
+    """(kind, drone) of an event: its type, or for free-form ``flight`` events the first word of
+    the detail ("start (group mask 0x02, ...)", "cf2: land ...")."""
+    kind, drone = event.get("type", ""), event.get("drone", "")
+    if kind in _KINDS:
+        return kind, drone
+    detail = str(event.get("detail", ""))
+    if ":" in detail.split(" ", 1)[0]:
+        drone, detail = detail.split(":", 1)
+        detail = detail.strip()
+    word = detail.split(" ", 1)[0].strip(",.;").lower() if detail else ""
+    return (word if word in _KINDS else kind), drone
+
+
 def _events(flight: Flight, type_: str, drone: str) -> list[float]:
     """Times (s since recording start) of events of ``type_`` for ``drone`` or the swarm."""
     t0 = flight.start_ns / 1e9
-    return sorted(e["t"] - t0 for e in flight.events
-                  if e.get("type") == type_ and e.get("drone", "") in ("", drone))
+    out = []
+    for e in flight.events:
+        kind, who = _kind(e)
+        if kind == type_ and who in ("", drone):
+            out.append(e["t"] - t0)
+    return sorted(out)
 
 
 def _window(flight: Flight, drone: str, t: np.ndarray) -> tuple[float, float]:
@@ -137,7 +158,7 @@ def _plan_fit_start(t: np.ndarray, setpoint: np.ndarray, plan: TopicData | None,
 
 def _start(flight: Flight, drone: str, t: np.ndarray, setpoint: np.ndarray):
     own = [e["t"] - flight.start_ns / 1e9 for e in flight.events
-           if e.get("type") == "start" and e.get("drone") == drone]
+           if _kind(e) == ("start", drone) and e.get("type") == "start"]
     if own:
         return own[0], "event"
     swarm = _events(flight, "start", drone)
