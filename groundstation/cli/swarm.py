@@ -1,0 +1,101 @@
+"""``cf swarm status``: a table of every drone's link, battery, state and estimator."""
+
+from __future__ import annotations
+
+import json
+import sys
+import time
+
+import click
+import numpy as np
+from rich.console import Console
+from rich.live import Live
+from rich.table import Table
+
+from groundstation.cli.common import SwarmSpec, connect, open_swarm, swarm_options
+from groundstation.monitor import DroneMonitor, log_toc_names
+
+stderr = Console(stderr=True)
+
+
+def drone_status(name: str, scf, monitor: DroneMonitor, link_quality: float | None) -> dict:
+    """One row of the status table: values as read from the drone."""
+    v = monitor.values
+    try:
+        states = scf.cf.supervisor.read_state_list()
+    except Exception:  # old firmware or link gone
+        states = []
+    variance = max((v.get(f"kalman.varP{a}", np.nan) for a in "XYZ"), default=np.nan)
+    return {"name": name, "uri": scf.cf.link_uri, "link_quality": link_quality,
+            "battery": v.get("pm.vbat"), "position": monitor.position().round(3).tolist(),
+            "position_variance": None if np.isnan(variance) else float(variance),
+            "supervisor": states, "drone_time_s": monitor.drone_time_ms / 1000.0,
+            "packets": monitor.packets}
+
+
+def status_table(rows: list[dict]) -> Table:
+    table = Table(title="swarm status", title_style="bold")
+    for col in ("drone", "uri", "link %", "battery V", "position m", "var m²", "state", "log pkts"):
+        table.add_column(col)
+    for r in rows:
+        lq = "-" if r["link_quality"] is None else f"{r['link_quality']:.0f}"
+        vb = "-" if r["battery"] is None else f"{r['battery']:.2f}"
+        var = "-" if r["position_variance"] is None else f"{r['position_variance']:.1e}"
+        table.add_row(r["name"], r["uri"], lq, vb, str(r["position"]), var,
+                      ", ".join(r["supervisor"]) or "-", str(r["packets"]))
+    return table
+
+
+@click.command("status")
+@swarm_options
+@click.option("--watch", is_flag=True, help="Keep refreshing until Ctrl-C.")
+@click.option("--json", "as_json", is_flag=True, help="Print one JSON snapshot on stdout.")
+def status(swarm_spec: SwarmSpec, watch: bool, as_json: bool) -> None:
+    """Link quality, battery, position, supervisor state and estimator of every drone.
+
+    \b
+    Examples:
+      cf swarm status --sim 4
+      cf swarm status --swarm swarm.toml --watch
+    """
+    with open_swarm(swarm_spec) as swarm, connect(swarm) as links:
+        monitors, quality = {}, {}
+        for name, scf in links.items():
+            monitors[name] = DroneMonitor(name)
+            monitors[name].start(scf.cf, period_ms=100, available=log_toc_names(scf.cf))
+            scf.cf.link_statistics.link_quality_updated.add_callback(
+                lambda q, n=name: quality.__setitem__(n, float(q)))
+        for m in monitors.values():
+            m.wait_first(5.0)
+
+        def snapshot() -> list[dict]:
+            if swarm.sim is not None:
+                for i, name in enumerate(links):
+                    quality[name] = swarm.sim.radio.link_quality(i)
+            return [drone_status(n, links[n], monitors[n], quality.get(n)) for n in links]
+
+        try:
+            if watch:
+                with Live(status_table(snapshot()), console=stderr, refresh_per_second=4) as live:
+                    while True:
+                        time.sleep(0.5)
+                        live.update(status_table(snapshot()))
+            rows = snapshot()
+        except KeyboardInterrupt:
+            rows = snapshot()
+        finally:
+            for m in monitors.values():
+                m.stop()
+    if not watch:
+        stderr.print(status_table(rows))
+    if as_json:
+        json.dump(rows, sys.stdout, indent=1)
+        sys.stdout.write("\n")
+
+
+@click.group("swarm")
+def command() -> None:
+    """Look at a swarm: ``cf swarm status``."""
+
+
+command.add_command(status)
