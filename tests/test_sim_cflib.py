@@ -253,3 +253,32 @@ def test_full_stack_flight_with_the_physics(tmp_path):
             scf.close_link()
         assert swarm.truth_position[1, 2] < 0.01  # the other drone never moved
         assert not swarm.crashed.any()
+
+
+def test_lossy_link_without_retransmission_exercises_cflib_resends(tmp_path):
+    """Connected, then 15 % loss each way and no radio retries: cflib resends what it
+    protects (param writes, log control, memory writes); the firmware answers repeats."""
+    import dataclasses
+
+    swarm = FakeSwarm(count=1, params=variables.PARAMS, logs=variables.LOGS)
+    firmware = SimFirmware(swarm, boot_offsets_ms=[0])
+    with start_with(swarm, firmware, speed=2.0, seed=11) as sim:
+        scf = connect(sim.uris[0], tmp_path)  # cflib's connection start is not resent
+        channel = sim.radio.channel
+        channel.config = dataclasses.replace(channel.config, loss=0.15, retries=0)
+        try:
+            for value in (0.1, 0.2, 0.3):
+                scf.cf.param.set_value("ctrlMel.kp_xy", value)
+            wait_until(lambda: swarm.param(0, "ctrlMel.kp_xy") == pytest.approx(0.3))
+            config = LogConfig("z", period_in_ms=10)
+            config.add_variable("stateEstimate.z")
+            with SyncLogger(scf, config) as logger:
+                stamps = [entry[0] for _, entry in zip(range(20), logger, strict=False)]
+            mem = trajectory_memory(scf.cf)
+            mem.trajectory = [Poly4D(1.0, z=Poly4D.Poly([1.0] + [0.0] * 7))]
+            assert mem.write_data_sync()
+        finally:
+            scf.close_link()
+    assert stamps == sorted(stamps) and len(set(stamps)) == len(stamps)
+    assert bytes(firmware.memory.trajectory[0][:132]) == bytes(mem.trajectory[0].pack())
+    assert channel.stats["up"].lost + channel.stats["down"].lost > 0
