@@ -647,3 +647,16 @@ def test_reboot_keeps_persistent_values_and_forgets_ram(fw, swarm):
     assert fw.logs[1].blocks == {} and fw.drone_time_ms(1) == 0
     assert fw.drone_time_ms(0) == BOOT[0] + 12345
     assert fw.poll(1)[0][0] == 0x0C  # boot banner again
+
+
+def test_platform_commands_echo_and_v2_log_start_in_ms(fw, swarm):
+    assert only(send(fw, CRTPPort.PLATFORM, 0, bytes([0, 1]))) == (0xDC, bytes([0, 1]))
+    assert only(send(fw, CRTPPort.PLATFORM, 0, bytes([3, 1]))) == (0xDC, b"")  # notification
+    assert send(fw, CRTPPort.PLATFORM, 2, b"app") == []
+    log_control(fw, bytes([6, 1]) + var(fw, "pm.vbat"))
+    assert log_control(fw, bytes([8, 1]) + struct.pack("<H", 7)) == bytes([8, 1, 0])
+    stamps = []
+    for ms in range(1, 22):
+        swarm.time = ms / 1000
+        stamps += [int.from_bytes(d[1:4], "little") - BOOT[0] for _, d in fw.poll(0)]
+    assert stamps == [7, 14, 21]  # a period of 7 ms: only the v2 start can say so
