@@ -37,7 +37,8 @@ Sink = Callable[[int, int, bytes], None]
 _MAX_LAG = 0.25  # wall s behind schedule before the clock rebases instead of catching up
 _YIELD_EVERY = 0.002  # wall s between yields when running flat out
 _HANDOFF_MAX = 0.005  # wall s the clock waits at most for transports queued on the lock
-_HANDOFF_NAP = 0.0001  # wall s naps meanwhile (short enough to keep 1-2 ms chunks timely)
+_HANDOFF_NAP = 0.00005  # wall s naps meanwhile (short enough to keep 1-2 ms chunks timely)
+_BUSY_WINDOW = 0.05  # wall s after an uplink packet during which a flat-out clock naps each step
 _MAX_PUMP_ROUNDS = 64  # bound on reply-of-reply rounds per pump (zero-latency ping-pong)
 
 
@@ -93,6 +94,7 @@ class SimRunner:
         self._thread: threading.Thread | None = None
         self._rebase = True
         self._wall0 = self._sim0 = 0.0
+        self._last_uplink = -math.inf
         self._last_error_log = -math.inf
 
     # ---- lifecycle ---------------------------------------------------------------------
@@ -169,6 +171,7 @@ class SimRunner:
             route = self._routes.get(index)
             if route is None or self.closed:
                 return False
+            self._last_uplink = time.perf_counter()
             now = self.time
             delivery = route.channel.uplink(now, index, header, data)
             self._pump(now)
@@ -179,6 +182,7 @@ class SimRunner:
         with self.lock:
             if self.closed:
                 return 0
+            self._last_uplink = time.perf_counter()
             indices = [i for i, r in sorted(self._routes.items()) if r.channel is channel]
             now = self.time
             copies = channel.broadcast(now, indices, header, data)
@@ -264,9 +268,14 @@ class SimRunner:
             self._hand_over()
             if self._pace(now):
                 last_yield = time.perf_counter()
-            elif time.perf_counter() - last_yield > _YIELD_EVERY:
-                time.sleep(0)  # flat out: still let the transports take the lock
-                last_yield = time.perf_counter()
+                continue
+            wall = time.perf_counter()  # flat out (or behind): still let the transports run
+            if wall - self._last_uplink < _BUSY_WINDOW:
+                time.sleep(_HANDOFF_NAP)  # a link is talking: give its threads the GIL
+                last_yield = wall
+            elif wall - last_yield > _YIELD_EVERY:
+                time.sleep(0)
+                last_yield = wall
 
     def _hand_over(self) -> None:
         """Let threads queued on the lock take it before the next step (bounded wait)."""
