@@ -28,6 +28,7 @@ Example: two simulated drones, flown with plain cflib from a second terminal:
   uri = 'udp://127.0.0.1:19850'
   with SyncCrazyflie(uri, cf=Crazyflie(rw_cache='./cache')) as scf:
       print(scf.cf.param.get_value('stabilizer.controller'))
+      scf.cf.supervisor.send_arming_request(True); time.sleep(0.5)
       hlc = scf.cf.high_level_commander
       hlc.takeoff(0.5, 2.0); time.sleep(3)
       hlc.go_to(0.5, 0.0, 0.5, 0.0, 2.0); time.sleep(3)
