@@ -14,8 +14,9 @@ then, one 24-byte radio packet at a time through cflib's memory API (``cf.mem.re
    terminator), so a shorter trajectory never runs into stale pieces.
 
 cflib waits forever for a missing memory ack, so every request here waits on an
-`Event` with a timeout that follows the measured round trip (3x the smoothed
-round trip, doubled after a loss, between `MIN_TIMEOUT` and ``block_timeout``),
+`Event` with a timeout that follows the measured round trip (RFC 6298: smoothed
+round trip + 4 deviations, doubled after a loss, between `MIN_TIMEOUT` and
+``block_timeout``),
 and a timed-out request is withdrawn from cflib's queues (its resend timer
 cancelled) before it is retried; writes are idempotent, so a duplicate is harmless.
 Drones upload in parallel threads; progress (bytes, speed, retries) is a rich bar
@@ -24,6 +25,7 @@ per drone on stderr.
 
 from __future__ import annotations
 
+import logging
 import threading
 import time
 from collections.abc import Callable, Mapping, Sequence
@@ -106,7 +108,8 @@ class TimedMemory:
         self.name = name
         self.max_timeout = max_timeout
         self.timeout = max_timeout  # current request timeout, s
-        self._srtt: float | None = None  # smoothed round trip, s
+        self._srtt: float | None = None  # smoothed round trip, s (RFC 6298)
+        self._rttvar = 0.0  # its mean deviation, s
         self._event = threading.Event()
         self._expect: tuple[str, int] | None = None
         self._outcome: tuple[bool, bytes] = (False, b"")
@@ -167,7 +170,7 @@ class TimedMemory:
         self._finish("read", mem, addr, False)
 
     def _request(self, kind: str, addr: int, start: Callable[[], object]) -> bytes:
-        """One request; the timeout tracks the round trip (TCP-like: 3 srtt, doubled on loss)."""
+        """One request; the timeout tracks the round trip as TCP does (RFC 6298)."""
         self._event.clear()
         self._expect = (kind, addr)
         timeout = self.timeout
@@ -176,9 +179,7 @@ class TimedMemory:
         finished = self._event.wait(timeout)
         self._expect = None
         if finished:
-            rtt = time.monotonic() - began
-            self._srtt = rtt if self._srtt is None else 0.875 * self._srtt + 0.125 * rtt
-            self.timeout = min(self.max_timeout, max(MIN_TIMEOUT, 3.0 * self._srtt + 0.01))
+            self._update_timeout(time.monotonic() - began)
         else:
             self.timeout = min(self.max_timeout, 2.0 * timeout)
             self._withdraw()
@@ -188,6 +189,16 @@ class TimedMemory:
             self._withdraw()
             raise OSError(f"memory {kind} at {addr} refused by the drone")
         return data
+
+    def _update_timeout(self, rtt: float) -> None:
+        """srtt + 4 rttvar, within [MIN_TIMEOUT, max_timeout]; doubled after each loss."""
+        if self._srtt is None:
+            self._srtt, self._rttvar = rtt, rtt / 2
+        else:
+            self._rttvar = 0.75 * self._rttvar + 0.25 * abs(self._srtt - rtt)
+            self._srtt = 0.875 * self._srtt + 0.125 * rtt
+        rto = self._srtt + 4.0 * self._rttvar
+        self.timeout = min(self.max_timeout, max(MIN_TIMEOUT, rto))
 
     def write(self, addr: int, data: bytes) -> None:
         self._request("write", addr,
@@ -316,17 +327,32 @@ def _define(commander, definitions: Sequence[Definition]) -> None:
 # ------------------------------------------------------------------ the swarm
 
 
+def quiet_cflib_memory_warnings() -> None:
+    """Hide cflib's "Address did not match" warnings: late answers to withdrawn requests."""
+    logging.getLogger("cflib.crazyflie.mem").setLevel(logging.ERROR)
+
+
 def pack_plans(
     trajectories: Mapping[str, Sequence[PiecewisePolynomial] | PiecewisePolynomial],
     fmt: str = "auto",
 ) -> dict[str, list[PackedTrajectory]]:
-    """Pack every drone's trajectories; `PackingError` names the drone."""
+    """Pack every drone's trajectories; `PackingError` names the drone.
+
+    With ``fmt="auto"`` a drone whose trajectories do not fit the memory together
+    (each alone may fit as poly4d) is packed all compressed instead.
+    """
     packed = {}
     for name, trajs in trajectories.items():
         trajs = [trajs] if isinstance(trajs, PiecewisePolynomial) else list(trajs)
         try:
             packed[name] = [pack(t, fmt) for t in trajs]
-            layout(packed[name])
+            try:
+                layout(packed[name])
+            except PackingError:
+                if fmt != "auto":
+                    raise
+                packed[name] = [pack(t, "compressed") for t in trajs]
+                layout(packed[name])
         except PackingError as exc:
             raise PackingError(f"{name}: {exc}") from exc
     return packed

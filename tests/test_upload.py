@@ -230,3 +230,7 @@ def test_plans_that_do_not_fit_are_refused_before_any_traffic():
     big = PiecewisePolynomial(np.ones(31), np.zeros((31, 4, 8)))
     with pytest.raises(PackingError, match="cf1: .*bytes"):
         pack_plans({"cf1": [big, big]}, "poly4d")
+    # auto: two 31-piece trajectories only fit together compressed
+    both = pack_plans({"cf1": [big, big]})["cf1"]
+    assert [p.format for p in both] == ["compressed", "compressed"]
+    assert [p.format for p in pack_plans({"cf1": [big]})["cf1"]] == ["poly4d"]

@@ -8,7 +8,7 @@ from pathlib import Path
 
 import click
 
-from groundstation.upload import RETRIES, pack_plans, upload_all
+from groundstation.upload import RETRIES, pack_plans, quiet_cflib_memory_warnings, upload_all
 from trajectories.packing import PackingError
 from trajectories.polynomial import PiecewisePolynomial
 
@@ -63,6 +63,7 @@ def command(plan: Path, swarm_spec: SwarmSpec, fmt: str | None, retries: int, ti
     Memory that already holds the same bytes is not rewritten.  Exit 1 when a
     drone cannot be reached or fails verification after the retries.
     """
+    quiet_cflib_memory_warnings()
     trajectories, formats = load_plan_trajectories(plan)
     try:
         plans = {}
