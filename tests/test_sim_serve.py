@@ -139,3 +139,5 @@ def test_serve_refuses_bad_values():
     runner = CliRunner()
     assert runner.invoke(main, ["sim", "serve", "--count", "0"]).exit_code == 2
     assert runner.invoke(main, ["sim", "serve", "--count", "1", "--loss", "2"]).exit_code == 2
+    too_high = runner.invoke(main, ["sim", "serve", "--count", "3", "--base-port", "65534"])
+    assert too_high.exit_code == 2 and "65535" in too_high.output

@@ -97,6 +97,8 @@ def serve(count: int, base_port: int, host: str, loss: float, latency: float,
         raise OperationalError(
             f"{exc.strerror}: choose another --base-port (or 0 for free ports)"
         ) from exc
+    except ValueError as exc:
+        raise InputError(f"--base-port: {exc}") from exc
     except OSError as exc:
         raise OperationalError(f"cannot serve on {host}: {exc}") from exc
     stop = threading.Event()

@@ -247,7 +247,11 @@ class SimRunner:
         self.swarm.step(self.chunk)
         now = self.time
         for index in range(self.swarm.count):
-            packets = self.firmware.poll(index)
+            try:
+                packets = self.firmware.poll(index)
+            except Exception:
+                self._log_error(f"firmware of drone {index} failed to poll")
+                continue
             route = self._routes.get(index)
             if route is None:
                 continue

@@ -96,6 +96,9 @@ class UdpServer:
 
     # ---- internals ---------------------------------------------------------------------
     def _bind_all(self, base_port: int) -> None:
+        last = base_port + len(self.indices) - 1
+        if base_port < 0 or (base_port and last > 65535):
+            raise ValueError(f"ports {base_port}..{last} do not fit in 1..65535")
         for k, index in enumerate(self.indices):
             port = 0 if base_port == 0 else base_port + k
             sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
