@@ -146,7 +146,9 @@ def plot_report(path: str, out: str, title: str | None = None) -> str:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    flight = read_flight(path)
+    flight = read_flight(path, topics=None)
+    if not flight.drones:
+        raise ValueError("the log holds no drone topics")
     rows = summarise(flight)
     fig = plt.figure(figsize=(15, 11), constrained_layout=True)
     grid = fig.add_gridspec(4, 3, height_ratios=[1.2, 1.2, 1.0, 0.22 + 0.09 * len(rows)])

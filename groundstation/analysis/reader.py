@@ -292,6 +292,9 @@ def read_flight(path: str, topics: Iterable[str] | None = None,
     only ``fields`` (the others read as NaN)."""
     wanted_topics = None if topics is None else set(topics)
     with open(path, "rb") as stream:
+        if stream.read(8) != b"\x89MCAP0\r\n":
+            raise ValueError("not an MCAP file")
+        stream.seek(0)
         try:
             summary = make_reader(stream).get_summary()
         except (McapError, EOFError, struct.error, ValueError):

@@ -85,8 +85,10 @@ def plot(flight: str, output: str, title: str | None) -> None:
         raise InputError(f"{output}: choose a .png, .svg or .pdf output")
     try:
         plot_report(_existing(flight), output, title)
-    except (ValueError, OSError) as exc:
-        raise OperationalError(f"{flight}: {exc}") from exc
+    except ValueError as exc:
+        raise InputError(f"{flight}: {exc}") from exc
+    except OSError as exc:
+        raise OperationalError(f"{output}: {exc}") from exc
     _console.print(f"wrote {output}")
 
 
@@ -115,7 +117,7 @@ def export(flight: str, csv_dir: str | None, tlog: str | None, origin: str | Non
             doc["tlog_packets"] = ex.export_tlog(flight, tlog, geo)
             _console.print(f"wrote {doc['tlog_packets']} MAVLink packets to {tlog}")
     except ValueError as exc:
-        raise InputError(str(exc)) from exc
+        raise InputError(f"{flight}: {exc}") from exc
     if as_json:
         json.dump(doc, sys.stdout)
         sys.stdout.write("\n")

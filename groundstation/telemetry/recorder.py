@@ -9,7 +9,8 @@ Time: drone log packets carry a 24-bit millisecond counter that wraps every 4.66
 counter is unwrapped (:class:`DroneClock`) and mapped to one time base: ``time_base="host"``
 (default) adds a per-drone offset fixed at that drone's first packet so that drone time lines up
 with the host clock (ns since the Unix epoch); ``time_base="drone"`` uses the unwrapped drone time
-itself (simulators, where all drones share one clock).  ``log_time`` is the mapped drone time of
+itself (simulators: ``clock_offsets_ms`` puts each drone's clock on the simulator's shared clock,
+see :func:`sim_clock_offsets`).  ``log_time`` is the mapped drone time of
 the sample, ``publish_time`` the host time it reached the ground station (mapped likewise).
 """
 
@@ -56,6 +57,14 @@ class DroneClock:
         else:
             self.last = max(self.last, raw)
         return wraps * WRAP_MS + raw
+
+
+def sim_clock_offsets(sim, index: Mapping[str, int]) -> dict[str, int]:
+    """``clock_offsets_ms`` that put simulated drones (``name -> simulator index``) on the
+    simulator's shared clock: each drone's clock counts from its own boot."""
+    with sim.runner.lock:
+        now = int(sim.swarm.time * 1000.0 + 1e-3)
+        return {name: now - int(sim.firmware.drone_time_ms(i)) for name, i in index.items()}
 
 
 @dataclass
@@ -108,6 +117,7 @@ class FlightRecorder:
         clock: Callable[[], int] = time.time_ns,
         metadata: Mapping[str, str] | None = None,
         tf: bool = True,
+        clock_offsets_ms: Mapping[str, int] | None = None,
     ) -> None:
         if time_base not in ("host", "drone"):
             raise ValueError("time_base must be 'host' or 'drone'")
@@ -121,6 +131,7 @@ class FlightRecorder:
         self._queue: queue.SimpleQueue = queue.SimpleQueue()
         self._clocks: dict[str, DroneClock] = {d: DroneClock() for d in self.drones}
         self._offsets: dict[str, int] = {}
+        self._clock_offsets = {d: int(v) for d, v in (clock_offsets_ms or {}).items()}
         self._last_ns = 0
         self._pending: list[tuple] = []  # drone time base: events/plans before any drone sample
         self._last_host = clock()
@@ -256,7 +267,7 @@ class FlightRecorder:
         """(ns in the time base, drone time s) of a drone sample."""
         ms = self._clocks.setdefault(drone, DroneClock()).unwrap(drone_time_ms)
         if self.time_base == "drone":
-            return ms * 1_000_000, ms / 1000.0
+            return (ms + self._clock_offsets.get(drone, 0)) * 1_000_000, ms / 1000.0
         if drone not in self._offsets:
             self._offsets[drone] = host_ns - ms * 1_000_000
         return ms * 1_000_000 + self._offsets[drone], ms / 1000.0
