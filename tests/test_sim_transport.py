@@ -210,7 +210,7 @@ def test_cflib_reports_connection_failure_for_unknown_drone(fake_sim):
 
 def test_second_simulator_while_one_is_open_is_refused(fake_sim):
     swarm = FakeSwarm(1)
-    with pytest.raises(inprocess.SimulatorRunning):
+    with pytest.raises(inprocess.SimulatorRunning, match=r"3 drones, started at .*test_sim_"):
         inprocess.start_with(swarm, FakeFirmware(swarm))
 
 

@@ -12,6 +12,7 @@ simulator name): starting a second one while another is open raises
 from __future__ import annotations
 
 import math
+import traceback
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Any
@@ -23,6 +24,14 @@ from .runner import SimRunner
 
 class SimulatorRunning(RuntimeError):
     """An in-process simulator is already current."""
+
+
+def _caller() -> str:
+    """file:line of the first frame outside this module (where a simulator was started)."""
+    for frame in reversed(traceback.extract_stack()[:-1]):
+        if frame.filename != __file__:
+            return f"{frame.filename}:{frame.lineno}"
+    return "?"
 
 
 def make_simulator(
@@ -150,9 +159,11 @@ def start_with(
     chunk: float = 0.002,
 ) -> SimHandle:
     """`start_inprocess` for a swarm and firmware built elsewhere (e.g. test doubles)."""
-    if link.current() is not None and not link.current().closed:
+    running = link.current()
+    if running is not None and not running.closed:
         raise SimulatorRunning(
-            "an in-process simulator is already running; close it before starting another"
+            f"an in-process simulator ({running.count} drones, started at "
+            f"{getattr(running, 'origin', '?')}) is still open; close it before starting another"
         )
     config = ChannelConfig(loss=loss, latency_ms=latency_ms, jitter_ms=jitter_ms,
                            bandwidth=bandwidth, retries=retries, queue_limit=queue_limit)
@@ -161,6 +172,7 @@ def start_with(
     radios = [RadioChannel(config, seed=seed * 1000 + k) for k in range(n_radios)]
     runner = SimRunner(swarm, firmware, speed=speed, chunk=chunk)
     hub = link.SimLinkHub(runner, radios, per_radio)
+    hub.origin = _caller()
     link.register()
     link.set_current(hub)
     runner.start()

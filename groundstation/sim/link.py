@@ -70,6 +70,7 @@ class SimLinkHub:
         self.count = runner.swarm.count
         self._links: dict[int, SimDriver] = {}
         self._closed = False
+        self.origin = "?"  # where the simulator was started (for error messages)
         for k, channel in enumerate(channels):
             indices = range(k * per_radio, min((k + 1) * per_radio, self.count))
             runner.attach(channel, indices, self._deliver)
