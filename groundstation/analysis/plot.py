@@ -146,7 +146,9 @@ def plot_report(path: str, out: str, title: str | None = None) -> str:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    flight = read_flight(path, topics=None)
+    from groundstation.analysis.summary import _summary_topics
+
+    flight = read_flight(path, topics=_summary_topics(path))  # all but /tf
     if not flight.drones:
         raise ValueError("the log holds no drone topics")
     rows = summarise(flight)
