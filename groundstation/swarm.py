@@ -305,8 +305,10 @@ class TimedSyncCrazyflie(SyncCrazyflie):
         self.cf.close_link()
         if not finished:
             raise TimeoutError(f"{self.name}: no connection to {self._link_uri} within {timeout} s")
-        raise ConnectionError(f"{self.name}: connecting to {self._link_uri} failed: "
-                              f"{self._error_message}")
+        # cflib appends tracebacks after a blank line and details on further lines
+        text = str(self._error_message or "no reason given").split("\n\n")[0]
+        reason = " ".join(line.strip() for line in text.splitlines() if line.strip())
+        raise ConnectionError(f"{self.name}: connecting to {self._link_uri} failed: {reason}")
 
     def wait_for_params(self, timeout: float | None = 10.0) -> None:  # type: ignore[override]
         """Wait for the parameter values, at most ``timeout`` s (`TimeoutError`)."""

@@ -130,12 +130,14 @@ def test_open_swarm_turns_config_errors_into_input_errors(tmp_path):
 
 
 def test_connect_reports_each_failed_drone_without_hanging(tmp_path):
-    drones = [SwarmDrone("cf1", "nosuch://x"), SwarmDrone("cf2", "udp://127.0.0.1:1")]
+    drones = [SwarmDrone("cf1", "nosuch://x"), SwarmDrone("cf2", "udp://127.0.0.1:1"),
+              SwarmDrone("cf3", "radio://0/80/2M/E7E7E7E7E7")]  # no Crazyradio here, or no drone
     with pytest.raises(ConnectError) as info:
         connect_all(drones, timeout=1.0, cache_dir=str(tmp_path))
-    assert set(info.value.errors) == {"cf1", "cf2"}
-    assert "cf1" in str(info.value) and "cf2" in str(info.value)
-    assert "nosuch://x" in info.value.errors["cf1"] or "driver" in info.value.errors["cf1"]
+    assert set(info.value.errors) == {"cf1", "cf2", "cf3"}
+    assert all(f"cf{k}" in str(info.value) for k in (1, 2, 3))
+    assert "nosuch://x" in info.value.errors["cf1"]
+    assert all("\n" not in reason for reason in info.value.errors.values())  # no tracebacks
 
 
 def test_connect_refuses_duplicate_names():
