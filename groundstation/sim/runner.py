@@ -1,6 +1,6 @@
 """The simulator clock: advances the swarm and moves packets between radios and firmware.
 
-`SimRunner` owns one lock (a `threading.Condition`) that guards the swarm, the
+`SimRunner` owns one lock (``lock``, a `threading.Condition`) that guards the swarm, the
 firmware and every `RadioChannel` attached to it.  Its thread advances
 ``swarm.step(chunk)`` in small steps (default 2 ms simulated) paced so simulated
 time runs at ``speed`` x wall time; after each step it collects
@@ -13,8 +13,12 @@ zero is answered at once (cflib's TOC download needs hundreds of round trips).
 ``speed``: 1 is real time; larger values run faster (e.g. 20); ``math.inf`` runs
 as fast as the CPU allows (tests).  When the host cannot keep up the clock runs
 as fast as it can and rebases, rather than bursting to catch up.  The lock is
-never held while sleeping.  An exception inside the loop is logged and the loop
-carries on (``errors`` counts them).
+never held while sleeping; between steps the clock first lets in the threads
+queued on the lock (`SharedLock`), and when it runs flat out while a link is
+talking it naps 50 us a step so cflib's threads get the GIL (cflib resends a
+request not answered within 0.2-1 s wall, and a duplicated memory-write ack
+deadlocks cflib 0.1.34's memory writer).  An exception inside the loop is logged
+and the loop carries on (``errors`` counts them).
 """
 
 from __future__ import annotations
