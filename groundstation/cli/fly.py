@@ -97,18 +97,25 @@ def run_flight(document: dict, swarm_spec: SwarmSpec, *, log_path=None, fmt="aut
 
 
 def _apply_profiles(swarm, connections) -> None:
-    """Each drone's firmware_profile from swarm.toml, before take-off."""
-    profiled = [d for d in swarm if d.firmware_profile]
-    if not profiled:
+    """Each drone's swarm.toml ``firmware_profile``, pushed in parallel and verified.
+
+    A profile that does not load is an input error (exit 2); a drone that does
+    not take it (rolled back, refused) stops the flight before take-off (exit 1).
+    """
+    if not any(d.firmware_profile for d in swarm):
         return
-    try:
-        from groundstation.params_ops import apply_profile
-    except ImportError:
-        stderr.print("[yellow]firmware profiles not supported in this build; skipped[/]")
-        return
-    for d in profiled:
-        result = apply_profile(connections[d.name], d.firmware_profile)
-        stderr.print(f"{d.name}: profile {d.firmware_profile}: {result}")
+    from groundstation.cli.params import choose_profiles
+    from groundstation.params_ops import push_all
+
+    chosen = choose_profiles(None, swarm)
+    with stderr.status("applying firmware profiles"):
+        results = push_all(connections, chosen.per_drone)
+    for result in results.values():
+        stderr.print(f"{result}")
+    failed = [str(r) for r in results.values() if not r.ok]
+    if failed:
+        raise OperationalError("firmware profile not applied, not flying:\n  "
+                               + "\n  ".join(failed))
 
 
 def flight_options(f):
