@@ -121,3 +121,24 @@ def test_endpoint_parsing():
     for bad in ("udp:nohost", "udp:1.2.3.4:0", "udp:h:70000"):
         with pytest.raises(ValueError):
             parse_endpoint(bad)
+
+
+def test_cli_bridges_simulated_drones_as_separate_vehicles(receiver):
+    from click.testing import CliRunner
+
+    from groundstation.cli import main
+
+    pytest.importorskip("groundstation.sim.inprocess")
+    port = receiver.getsockname()[1]
+    result = CliRunner().invoke(main, ["mavlink", "bridge", "--sim", "2", "--to",
+                                       f"udp:127.0.0.1:{port}", "--duration", "2"])
+    assert result.exit_code == 0, result.output
+    msgs = _drain(receiver, mavlink2.MAVLink(None), want=20)
+    systems = {m.get_srcSystem() for m in msgs if m.get_type() == "HEARTBEAT"}
+    assert systems == {1, 2}
+    pos = {m.get_srcSystem(): m for m in msgs if m.get_type() == "LOCAL_POSITION_NED"}
+    assert set(pos) == {1, 2}
+    assert all(abs(p.z) < 0.05 for p in pos.values())  # on the floor: down ≈ 0
+    bad = CliRunner().invoke(main, ["mavlink", "bridge", "--sim", "1", "--to",
+                                     "udp:nowhere"])
+    assert bad.exit_code == 2, bad.output

@@ -185,3 +185,39 @@ def test_wait_until_follows_drone_time():
     threading.Thread(target=feed).start()
     assert att.wait_until(0.15, timeout=5.0)
     assert att.state["x"] == 0.0
+
+
+def test_attach_records_a_simulated_drone_through_cflib(tmp_path):
+    pytest.importorskip("groundstation.sim.inprocess")
+    from groundstation.swarm import connect_all, sim_swarm
+    from groundstation.telemetry.recorder import sim_clock_offsets
+
+    path = tmp_path / "sim.mcap"
+    with sim_swarm(1) as swarm, connect_all(swarm, timeout=20, cache_dir="") as links:
+        offsets = sim_clock_offsets(swarm.sim, {"cf1": 0})
+        rec = FlightRecorder(str(path), ["cf1"], time_base="drone", clock_offsets_ms=offsets)
+        att = rec.attach(links["cf1"], "cf1", needs={"position": 50, "setpoint": 50,
+                                                     "battery": 2, "attitude": 25})
+        assert att.wait_until(0.001, timeout=10)
+        t0 = att.drone_time
+        assert att.wait_until(t0 + 1.5, timeout=20)
+        att.stop()
+        rec.close()
+    summary, messages = _messages(path)
+    state = [json.loads(m.data) for _s, c, m in messages if c.topic == "/cf1/state"]
+    pose_rate = att.plan.rates_hz[next(v.name for v in att.plan.variables if v.field == "x")]
+    assert len(state) >= 0.8 * pose_rate * 1.5
+    for s in state:
+        jsonschema.validate(s, topics_schema("cf.State"))
+        assert {"x", "y", "z", "sx"} <= set(s)
+    # attitude rides in another (slower) block: cached into the pose messages once it arrives
+    assert sum({"qw", "roll"} <= set(s) for s in state) >= 0.8 * len(state)
+    t = np.array([s["t"] for s in state])
+    assert np.all(np.diff(t) > 0)
+    assert np.median(np.diff(t)) == pytest.approx(1 / pose_rate, rel=0.05)
+
+
+def topics_schema(name):
+    from groundstation.telemetry.topics import schema
+
+    return schema(name)
