@@ -42,7 +42,7 @@ def make_simulator(
     from .swarm import SimSwarm
 
     swarm = SimSwarm(count, initial_positions=initial_positions, seed=seed)
-    return swarm, SimFirmware(swarm)
+    return swarm, SimFirmware(swarm, seed=seed)
 
 
 @dataclass
