@@ -103,6 +103,11 @@ def test_cli_summary_json_and_plot(recorded, tmp_path):
     result = runner.invoke(main, ["log", "plot", str(path), "-o", str(png)])
     assert result.exit_code == 0, result.output
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and png.stat().st_size > 50_000
+    page = tmp_path / "report.html"
+    result = runner.invoke(main, ["log", "plot", str(path), "-o", str(page)])
+    assert result.exit_code == 0, result.output
+    text = page.read_text()
+    assert "data:image/png;base64," in text and "e1_relative" in text and "cf3" in text
     missing = runner.invoke(main, ["log", "summary", str(tmp_path / "nope.mcap")])
     assert missing.exit_code == 2
 

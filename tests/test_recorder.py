@@ -195,7 +195,8 @@ def test_attach_records_a_simulated_drone_through_cflib(tmp_path):
     path = tmp_path / "sim.mcap"
     with sim_swarm(1) as swarm, connect_all(swarm, timeout=20, cache_dir="") as links:
         offsets = sim_clock_offsets(swarm.sim, {"cf1": 0})
-        rec = FlightRecorder(str(path), ["cf1"], time_base="drone", clock_offsets_ms=offsets)
+        rec = FlightRecorder.for_swarm(str(path), swarm)
+        assert rec.time_base == "drone" and rec._clock_offsets == offsets
         att = rec.attach(links["cf1"], "cf1", needs={"position": 50, "setpoint": 50,
                                                      "battery": 2, "attitude": 25})
         assert att.wait_until(0.001, timeout=10)

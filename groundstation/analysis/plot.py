@@ -167,6 +167,41 @@ def plot_report(path: str, out: str, title: str | None = None) -> str:
         span = max((r.duration or 0.0) for r in rows) if rows else 0.0
         title = f"Flight report — {Path(path).name}: {len(rows)} drones, {span:.1f} s"
     fig.suptitle(title, fontsize=13, fontweight="bold")
+    if str(out).lower().endswith(".html"):
+        import io
+
+        buffer = io.BytesIO()
+        fig.savefig(buffer, format="png", dpi=110)
+        plt.close(fig)
+        with open(out, "w", encoding="utf-8") as f:
+            f.write(_html(title, buffer.getvalue(), rows))
+        return out
     fig.savefig(out, dpi=110)
     plt.close(fig)
     return out
+
+
+def _html(title: str, png: bytes, rows: list[DroneSummary]) -> str:
+    """A self-contained page: the picture and every summary number per drone."""
+    import base64
+    import html
+
+    fields = [k for k in rows[0].to_json() if k != "drone"] if rows else []
+    head = "".join(f"<th>{html.escape(r.drone)}</th>" for r in rows)
+    body = "".join(
+        f"<tr><td>{html.escape(k)}</td>"
+        + "".join(f"<td>{_cell(r.to_json()[k])}</td>" for r in rows) + "</tr>" for k in fields)
+    image = base64.b64encode(png).decode()
+    return (f"<!doctype html><html><head><meta charset='utf-8'><title>{html.escape(title)}"
+            "</title><style>body{font-family:sans-serif;margin:2em}table{border-collapse:"
+            "collapse}td,th{border:1px solid #ccc;padding:2px 8px;text-align:right}"
+            "</style></head><body>"
+            f"<h1>{html.escape(title)}</h1><img style='max-width:100%' "
+            f"src='data:image/png;base64,{image}'><h2>Summary</h2><table><tr><th>"
+            f"</th>{head}</tr>{body}</table></body></html>")
+
+
+def _cell(value) -> str:
+    if isinstance(value, float):
+        return f"{value:.6g}"
+    return "–" if value is None else str(value)

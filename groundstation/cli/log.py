@@ -75,14 +75,14 @@ def summary(flight: str, as_json: bool) -> None:
 @command.command()
 @click.argument("flight", type=click.Path(dir_okay=False))
 @click.option("-o", "--output", required=True, type=click.Path(dir_okay=False),
-              help="REPORT.png (or .svg/.pdf)")
+              help="REPORT.png (or .svg, .pdf, .html: picture plus every number)")
 @click.option("--title", default=None, help="figure title")
 def plot(flight: str, output: str, title: str | None) -> None:
     """Planned vs flown path, tracking error, battery and estimator variance per drone."""
     from groundstation.analysis.plot import plot_report
 
-    if Path(output).suffix.lower() not in (".png", ".svg", ".pdf"):
-        raise InputError(f"{output}: choose a .png, .svg or .pdf output")
+    if Path(output).suffix.lower() not in (".png", ".svg", ".pdf", ".html"):
+        raise InputError(f"{output}: choose a .png, .svg, .pdf or .html output")
     try:
         plot_report(_existing(flight), output, title)
     except ValueError as exc:

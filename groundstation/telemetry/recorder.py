@@ -147,6 +147,21 @@ class FlightRecorder:
         self._thread = threading.Thread(target=self._run, name="mcap-writer", daemon=True)
         self._thread.start()
 
+    @classmethod
+    def for_swarm(cls, path: str, swarm, names: Sequence[str] | None = None,
+                  **kwargs) -> FlightRecorder:
+        """A recorder for a ``groundstation.swarm.Swarm``: with the in-process simulator, the
+        simulator's shared clock as time base (right at any ``--sim-speed``) and a truth topic
+        per drone; with real drones, the host clock."""
+        names = list(names if names is not None else swarm.names)
+        sim = getattr(swarm, "sim", None)
+        if sim is None:
+            return cls(path, names, **kwargs)
+        index = {d.name: int(d.uri.split("://", 1)[1]) for d in swarm if d.name in names}
+        kwargs.setdefault("truth", True)
+        return cls(path, names, time_base="drone",
+                   clock_offsets_ms=sim_clock_offsets(sim, index), **kwargs)
+
     # ------------------------------------------------------------------ producer side (any thread)
     def record_state(self, drone: str, drone_time_ms: int, values: Mapping[str, float]) -> None:
         """cf.State fields (m, m/s, rad, ...); also emits /tf when a position is present."""
