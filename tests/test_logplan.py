@@ -135,3 +135,10 @@ def test_decode_scales_to_si_and_converts_attitude():
     assert s["roll"] == pytest.approx(math.pi / 2)
     assert s["pitch"] == pytest.approx(-math.radians(10))  # firmware's legacy pitch sign
     assert s["yaw"] == pytest.approx(-math.pi / 4)
+
+
+def test_drones_sharing_a_radio_are_counted_per_dongle():
+    uris = ["radio://0/80/2M/E7E7E7E701", "radio://0/80/2M/E7E7E7E702", "radio://1/90/2M/E7",
+            "sim://0", "udp://127.0.0.1:19850"]
+    assert logplan.drones_per_radio(uris) == {uris[0]: 2, uris[1]: 2, uris[2]: 1, uris[3]: 1,
+                                              uris[4]: 1}

@@ -222,3 +222,21 @@ def topics_schema(name):
     from groundstation.telemetry.topics import schema
 
     return schema(name)
+
+
+def test_for_swarm_uses_the_host_clock_for_real_drones(tmp_path):
+    class Drone:
+        def __init__(self, name, uri):
+            self.name, self.uri = name, uri
+
+    class Swarm:
+        sim = None
+        names = ["cf1", "cf2"]
+
+        def __iter__(self):
+            return iter([Drone("cf1", "radio://0/80/2M/E7E7E7E701"),
+                         Drone("cf2", "radio://0/80/2M/E7E7E7E702")])
+
+    rec = FlightRecorder.for_swarm(str(tmp_path / "r.mcap"), Swarm())
+    assert rec.time_base == "host" and rec.drones == ("cf1", "cf2")
+    rec.close()

@@ -123,7 +123,11 @@ def _tlog_packets(flight: Flight, origin: mav_enc.GeoOrigin) -> Iterator[tuple[i
 
 def export_tlog(path: str, tlog: str, origin: mav_enc.GeoOrigin | None = None) -> int:
     """Write ``tlog``; returns the number of MAVLink packets."""
-    flight = read_flight(path, topics=None)
+    from groundstation.analysis.summary import _summary_topics
+
+    wanted = _summary_topics(path)  # all but /tf
+    flight = read_flight(path, topics=None if wanted is None else [
+        t for t in wanted if t.endswith(("/state", "/battery"))])
     offset = _epoch_offset_ns(flight, path)
     packets = sorted(_tlog_packets(flight, origin or mav_enc.GeoOrigin()), key=lambda p: p[0])
     with open(tlog, "wb") as f:
