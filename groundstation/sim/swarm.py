@@ -123,6 +123,8 @@ class SimSwarm:
         self._gyro_k = 0
         self._update_controller_selection()
         self._load_process_noise()
+        self._cache: dict[str, np.ndarray] = {}
+        self._cache_tick = -1
         self._logs = self._log_table()
 
     # ------------------------------------------------------------------ truth
@@ -312,14 +314,25 @@ class SimSwarm:
         """(count,) current values of a log variable or parameter, firmware units."""
         fn = self._logs.get(name)
         if fn is not None:
-            return np.asarray(fn(), dtype=float)
+            return np.array(fn(), dtype=float)  # a copy: callers cannot alter the state
         if name in self.params:
             return self.params[name].copy()
         raise ValueError(f"unknown log variable or parameter {name!r}")
 
     def estimated_quaternion(self) -> np.ndarray:
         """(count, 4) w, x, y, z: truth composed with the estimator's attitude error."""
-        return quat_multiply(self.truth_quaternion, self.estimator.estimated_quaternion_offset())
+        return self._per_step("quat", lambda: quat_multiply(
+            self.truth_quaternion, self.estimator.estimated_quaternion_offset()))
+
+    def _per_step(self, key: str, compute: Callable[[], np.ndarray]) -> np.ndarray:
+        """Compute a derived log quantity once per physics step (many log variables share it)."""
+        if self._cache_tick != self._tick:
+            self._cache.clear()
+            self._cache_tick = self._tick
+        value = self._cache.get(key)
+        if value is None:
+            value = self._cache[key] = compute()
+        return value
 
     def supervisor_info(self) -> np.ndarray:
         bits = SUPERVISOR_INFO_BITS
@@ -348,9 +361,12 @@ class SimSwarm:
         t: dict[str, Callable[[], np.ndarray]] = {}
 
         def euler_deg():
-            e = np.degrees(euler_from_quat(self.estimated_quaternion()))
-            e[:, 1] *= -1.0  # firmware's legacy inverted pitch
-            return e
+            def compute():
+                e = np.degrees(euler_from_quat(self.estimated_quaternion()))
+                e[:, 1] *= -1.0  # firmware's legacy inverted pitch
+                return e
+
+            return self._per_step("euler", compute)
 
         for k, a in enumerate("xyz"):
             t[f"stateEstimate.{a}"] = lambda k=k: est.position[:, k]
@@ -362,8 +378,9 @@ class SimSwarm:
             t[f"acc.{a}"] = lambda k=k: self.imu.acc[:, k] / g
             t[f"gyro.{a}"] = lambda k=k: np.degrees(self.imu.gyro[:, k])
             t[f"kalman.state{a.upper()}"] = lambda k=k: est.position[:, k]
-            t[f"kalman.stateP{a.upper()}"] = lambda k=k: np.einsum(
-                "nji,nj->ni", self.bodies.rotation(), est.velocity)[:, k]
+            t[f"kalman.stateP{a.upper()}"] = lambda k=k: self._per_step(
+                "body_velocity",
+                lambda: np.einsum("nji,nj->ni", self.bodies.rotation(), est.velocity))[:, k]
             t[f"kalman.var{a.upper()}"] = lambda k=k: est.p00[:, k]
             t[f"kalman.varP{a.upper()}"] = lambda k=k: est.p11[:, k]
             t[f"kalman.varD{k}"] = lambda k=k: est.att_var[:, k]
@@ -383,7 +400,7 @@ class SimSwarm:
             sign = -1.0 if a != "roll" else 1.0  # firmware pitch/yaw command signs
             t[f"ctrlMel.cmd_{a}"] = lambda k=k, s=sign: s * self.mellinger.cmd_torque[:, k]
         for k in range(4):
-            t[f"motor.m{k + 1}"] = lambda k=k: self._motor_pwm()[:, k]
+            t[f"motor.m{k + 1}"] = lambda k=k: self._per_step("pwm", self._motor_pwm)[:, k]
         t["pm.vbat"] = lambda: self.battery.voltage
         t["pm.vbatMV"] = lambda: np.floor(self.battery.voltage * 1000.0)
         t["pm.state"] = lambda: self.battery.state
