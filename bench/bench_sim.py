@@ -6,7 +6,7 @@ baseline; the ratio column shows how little the per-step cost grows with the
 swarm (the target is >= 10x real time at 50 drones on one core).  CPU time is
 shown beside wall time because a shared machine inflates the latter.
 
-    .venv/bin/python bench/bench_sim.py [--seconds 5]
+    .venv/bin/python bench/bench_sim.py [--seconds 5] [--repeat 3]
 """
 
 from __future__ import annotations
@@ -52,25 +52,32 @@ def airborne(count: int) -> SimSwarm:
     return swarm
 
 
-def measure(count: int, mode: str, seconds: float) -> tuple[float, float, float]:
-    """(sim s per wall s, sim s per CPU s, worst height error m) for one workload."""
-    swarm = airborne(count)
-    if mode == "tracking":
-        traj = figure_eight()
-        for i in range(count):
-            swarm.hl_start_trajectory(i, traj, relative_position=True)
-    wall0, cpu0 = time.perf_counter(), time.process_time()
-    swarm.step(seconds)
-    wall, cpu = time.perf_counter() - wall0, time.process_time() - cpu0
-    height_error = float(np.max(np.abs(swarm.truth_position[:, 2] - 1.0)))
-    return seconds / wall, seconds / cpu, height_error
+def measure(count: int, mode: str, seconds: float, repeat: int) -> tuple[float, float, float]:
+    """Best of ``repeat`` runs: (sim s per wall s, sim s per CPU s, worst height error m)."""
+    best_wall = best_cpu = 0.0
+    height_error = 0.0
+    for _ in range(repeat):
+        swarm = airborne(count)
+        if mode == "tracking":
+            traj = figure_eight()
+            for i in range(count):
+                swarm.hl_start_trajectory(i, traj, relative_position=True)
+        wall0, cpu0 = time.perf_counter(), time.process_time()
+        swarm.step(seconds)
+        wall, cpu = time.perf_counter() - wall0, time.process_time() - cpu0
+        best_wall, best_cpu = max(best_wall, seconds / wall), max(best_cpu, seconds / cpu)
+        height_error = max(height_error,
+                           float(np.max(np.abs(swarm.truth_position[:, 2] - 1.0))))
+    return best_wall, best_cpu, height_error
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--seconds", type=float, default=5.0, help="simulated seconds per run")
+    parser.add_argument("--repeat", type=int, default=3, help="runs per row, best is shown")
     args = parser.parse_args()
-    print(f"SimSwarm speed, {args.seconds:g} simulated s per run (1 kHz physics)")
+    print(f"SimSwarm speed, best of {args.repeat} runs of {args.seconds:g} simulated s "
+          "(1 kHz physics, 500 Hz attitude, 100 Hz planner/estimator/position)")
     header = (f"{'drones':>6} {'mode':>9} {'sim/wall':>9} {'sim/CPU':>8} {'vs 1 drone':>10} "
               f"{'drone-s/s':>10} {'max |dz|':>9}")
     print(header)
@@ -78,7 +85,7 @@ def main() -> None:
     for mode in ("hover", "tracking"):
         baseline = None
         for count in COUNTS:
-            per_wall, per_cpu, dz = measure(count, mode, args.seconds)
+            per_wall, per_cpu, dz = measure(count, mode, args.seconds, args.repeat)
             baseline = baseline or per_cpu
             print(f"{count:>6} {mode:>9} {per_wall:>8.1f}x {per_cpu:>7.1f}x "
                   f"{per_cpu / baseline:>10.2f} {per_cpu * count:>10.0f} {dz:>8.3f}m")
