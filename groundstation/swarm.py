@@ -316,6 +316,12 @@ class TimedSyncCrazyflie(SyncCrazyflie):
             raise TimeoutError(f"{self.name}: parameter values not received within {timeout} s")
 
     def close_link(self, timeout: float = 5.0) -> None:  # type: ignore[override]
+        # cancel cflib's pending resend timers first: they would fire on a closed link
+        patterns = getattr(self.cf, "_answer_patterns", {})
+        for pattern in list(patterns):
+            timer = patterns.pop(pattern, None)
+            if timer is not None:
+                timer.cancel()
         if self.is_link_open():
             self._disconnect_event = event = Event()
             self.cf.close_link()
