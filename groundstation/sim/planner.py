@@ -107,7 +107,10 @@ class SwarmPlanner:
         self.setpoint = np.zeros((count, N_SETPOINT_DERIVS, 4))  # [deriv, axis]
         self.setpoint[:, 0, :3] = positions
         self.finished = np.zeros(count, dtype=bool)  # trajectory done, holding
-        self._queue: list[list[tuple[np.ndarray, float]]] = [[] for _ in range(count)]
+        # per drone: derivative coefficients of all pieces (P, 4, 4, 8), absolute piece
+        # end times (P,), index of the current piece
+        self._plans: list[tuple[np.ndarray, np.ndarray] | None] = [None] * count
+        self._piece = np.zeros(count, dtype=int)
 
     # evaluation (every planner tick) -------------------------------------------
     def evaluate(self, t: float) -> np.ndarray:
@@ -123,10 +126,12 @@ class SwarmPlanner:
 
     def _advance(self, i: int, t: float) -> None:
         while t >= self.piece_end[i]:
-            queue = self._queue[i]
-            if queue:
-                coeffs, duration = queue.pop(0)
-                self._load(i, coeffs, self.piece_end[i], duration)
+            plan = self._plans[i]
+            if plan is not None and self._piece[i] + 1 < len(plan[1]):
+                k = self._piece[i] = self._piece[i] + 1
+                self.deriv[i] = plan[0][k]
+                self.piece_start[i] = plan[1][k - 1]
+                self.piece_end[i] = plan[1][k]
                 continue
             # end of the plan: hold the end point with zero rates
             end = self._value_at(i, self.piece_end[i] - self.piece_start[i])
@@ -142,17 +147,12 @@ class SwarmPlanner:
         powers = tau ** np.arange(N_COEFFS)
         return self.deriv[i, 0] @ powers
 
-    def _load(self, i: int, coeffs: np.ndarray, start: float, duration: float) -> None:
-        self.deriv[i] = np.einsum("kij,aj->kai", _D, coeffs)
-        self.piece_start[i] = start
-        self.piece_end[i] = start + duration
-
     def _hold(self, i: int, point: np.ndarray) -> None:
         self.deriv[i] = 0.0
         self.deriv[i, 0, :, 0] = point
         self.piece_start[i] = 0.0
         self.piece_end[i] = np.inf
-        self._queue[i] = []
+        self._plans[i] = None
 
     # commands -------------------------------------------------------------------
     def current(self, i: int, t: float) -> np.ndarray:
@@ -166,11 +166,14 @@ class SwarmPlanner:
 
     def start(self, i: int, traj: PiecewisePolynomial, t: float, state: int) -> None:
         """Fly ``traj`` (absolute coordinates) from time t."""
-        pieces = list(zip(traj.coefficients, traj.durations, strict=True))
-        coeffs, duration = pieces[0]
-        self._queue[i] = [(c, float(d)) for c, d in pieces[1:]]
-        self._load(i, coeffs, t, float(duration))
-        self.trajectory_end[i] = t + traj.duration
+        derivs = np.einsum("kij,paj->pkai", _D, traj.coefficients)  # (P, 4, 4, 8)
+        ends = t + np.cumsum(traj.durations)
+        self._plans[i] = (derivs, ends)
+        self._piece[i] = 0
+        self.deriv[i] = derivs[0]
+        self.piece_start[i] = t
+        self.piece_end[i] = ends[0]
+        self.trajectory_end[i] = ends[-1]
         self.state[i] = state
         self.finished[i] = False
 
