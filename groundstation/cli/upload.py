@@ -77,7 +77,9 @@ def command(plan: Path, swarm_spec: SwarmSpec, fmt: str | None, retries: int, ti
             raise InputError(f"{plan}: drone(s) {', '.join(missing)} not in the swarm "
                              f"({', '.join(swarm.names)})")
         drones = [swarm[n] for n in plans]
-        with connect(drones, timeout=timeout, wait_params=False) as links:
+        # all parameter values first: the upload then has the radio to itself, and closing
+        # while cflib still fetches values races in cflib (link set to None under its sender)
+        with connect(drones, timeout=timeout, wait_params=True) as links:
             results = upload_all(links, plans, retries=retries, show_progress=True)
     failed = [r for r in results.values() if not r.ok]
     if as_json:
