@@ -171,6 +171,15 @@ def test_attachment_decodes_blocks_counts_gaps_and_thins_slow_topics(tmp_path):
     assert link and link[-1]["dropped"] <= att.dropped and link[-1]["received"] <= att.received
 
 
+def test_block_counter_forgives_reordering_and_ignores_duplicates():
+    from groundstation.telemetry.attach import _BlockCounter
+
+    counter = _BlockCounter(20)
+    for ts in (0, 20, 60, 40, 80, 80, 140, 100):  # 40 late, 80 twice, 120 lost
+        counter.packet(ts)
+    assert counter.received == 7 and counter.duplicates == 1 and counter.dropped == 1
+
+
 def test_wait_until_follows_drone_time():
     plan = logplan.plan_logging({"position": 50}, available={
         "stateEstimate.x": "float", "stateEstimate.y": "float", "stateEstimate.z": "float"})
@@ -240,3 +249,19 @@ def test_for_swarm_uses_the_host_clock_for_real_drones(tmp_path):
     rec = FlightRecorder.for_swarm(str(tmp_path / "r.mcap"), Swarm())
     assert rec.time_base == "host" and rec.drones == ("cf1", "cf2")
     rec.close()
+
+
+def test_events_sit_among_the_samples_when_drone_clocks_run_fast(tmp_path):
+    now = [1_700_000_000_000_000_000]
+    rec = FlightRecorder(str(tmp_path / "fast.mcap"), ["cf1"], clock=lambda: now[0])
+    for k in range(100):  # a simulator at 4x: 40 ms of drone time per 10 ms of host time
+        rec.record_state("cf1", 1000 + 40 * k, {"x": 0.0, "y": 0.0, "z": 0.0})
+        if k == 60:
+            now[0] += 5_000_000
+            rec.event("start")
+        now[0] += 5_000_000 if k == 60 else 10_000_000
+    rec.close()
+    _summary, messages = _messages(tmp_path / "fast.mcap")
+    state = [m.log_time for _s, c, m in messages if c.topic == "/cf1/state"]
+    start = next(m.log_time for _s, c, m in messages if c.topic == "/events")
+    assert state[60] < start < state[61]

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import threading
 import time
+from collections import deque
 from collections.abc import Mapping
 
 from groundstation.telemetry import logplan
@@ -21,23 +22,36 @@ _NEED_TOPICS = {"battery": "battery", "estimator": "estimator", "motors": "motor
 
 
 class _BlockCounter:
-    """Counts received and missing packets of one block from its timestamp gaps."""
+    """Counts received and missing packets of one block from its timestamp gaps; a late
+    (reordered) packet fills the gap it left, a duplicate is ignored."""
+
+    RECENT = 64
 
     def __init__(self, period_ms: int) -> None:
         self.period_ms = period_ms
         self.last: int | None = None
         self.received = 0
         self.dropped = 0
+        self.duplicates = 0
+        self._recent: deque[int] = deque(maxlen=self.RECENT)
 
-    def packet(self, timestamp_ms: int) -> None:
+    def packet(self, timestamp_ms: int) -> bool:
+        """Account one packet; False for a duplicate."""
+        if timestamp_ms in self._recent:
+            self.duplicates += 1
+            return False
+        self._recent.append(timestamp_ms)
         self.received += 1
-        if self.last is not None:
-            gap = (timestamp_ms - self.last) % WRAP_MS
-            if gap < WRAP_MS // 2:
-                self.dropped += max(0, round(gap / self.period_ms) - 1)
-                self.last = timestamp_ms
-        else:
+        if self.last is None:
             self.last = timestamp_ms
+            return True
+        gap = (timestamp_ms - self.last) % WRAP_MS
+        if gap < WRAP_MS // 2:
+            self.dropped += max(0, round(gap / self.period_ms) - 1)
+            self.last = timestamp_ms
+        elif self.dropped:  # older than the newest: it was counted missing, now it came
+            self.dropped -= 1
+        return True
 
 
 class LogAttachment:
@@ -78,7 +92,8 @@ class LogAttachment:
         counter = self._counters.get(name)
         if counter is None:
             return
-        counter.packet(timestamp)
+        if not counter.packet(timestamp):
+            return  # a duplicate (radio retransmission)
         decoded = logplan.decode(self._variables[name], data)
         rec = self.recorder
         for topic, values in decoded.items():

@@ -133,6 +133,7 @@ class FlightRecorder:
         self._offsets: dict[str, int] = {}
         self._clock_offsets = {d: int(v) for d, v in (clock_offsets_ms or {}).items()}
         self._last_ns = 0
+        self._have_sample = False
         self._pending: list[tuple] = []  # drone time base: events/plans before any drone sample
         self._last_host = clock()
         self._closed = False
@@ -288,8 +289,10 @@ class FlightRecorder:
         return ms * 1_000_000 + self._offsets[drone], ms / 1000.0
 
     def _host_to_base(self, host_ns: int) -> int:
-        """Host time in the time base (drone base: extrapolated from the latest drone sample)."""
-        if self.time_base == "host":
+        """A host instant in the time base: extrapolated from the newest drone sample (so events
+        sit right among the samples whatever the drone clocks' rate, e.g. a simulator run
+        faster than real time), or the host clock itself before any sample (host base)."""
+        if not self._have_sample:
             return host_ns
         return self._last_ns + (host_ns - self._last_host)
 
@@ -303,14 +306,15 @@ class FlightRecorder:
 
     def _write(self, kind, drone, drone_time_ms, host_ns, payload) -> None:
         if kind in ("event", "plan"):
-            if drone_time_ms is None and self.time_base == "drone" and self._last_ns == 0:
+            if drone_time_ms is None and self.time_base == "drone" and not self._have_sample:
                 self._pending.append((kind, drone, drone_time_ms, host_ns, payload))
                 return  # drone time base: wait for the first drone sample to place it
             self._write_host(kind, drone, drone_time_ms, host_ns, payload)
             return
         ns, t = self._drone_ns(drone, drone_time_ms, host_ns)
-        if self.time_base == "drone":
-            self._last_ns, self._last_host = max(self._last_ns, ns), host_ns
+        if not self._have_sample or ns >= self._last_ns:
+            self._last_ns, self._last_host, self._have_sample = ns, host_ns, True
+        if self._pending:
             pending, self._pending = self._pending, []
             for item in pending:
                 self._write_host(*item, at_ns=ns)
