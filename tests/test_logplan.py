@@ -98,6 +98,9 @@ def test_budget_stretches_periods_for_shared_radios():
     assert alone.scale == 1.0 and alone.rates_hz["stateEstimateZ.x"] == 100
     assert ten.radio_packets_per_s <= 400 + 1e-9 < 10 * alone.packets_per_s
     assert ten.rates_hz["stateEstimateZ.x"] < 100
+    fast = plan_logging(logplan.flight_needs(100), drones_per_radio=5, time_scale=2.0)
+    assert fast.packets_per_s * 5 * 2 <= 400 + 1e-9  # a 2x simulator: budget of wall time
+    assert fast.blocks == ten.blocks
     with pytest.raises(LogPlanError):
         plan_logging({f"g.v{i}": 100.0 for i in range(120)}, drones_per_radio=50)
 

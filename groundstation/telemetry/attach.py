@@ -204,14 +204,15 @@ class LogAttachment:
 
 def attach(recorder: FlightRecorder | None, scf, drone: str, plan: logplan.LogPlan | None = None,
            *, needs: Mapping[str, float] | None = None, drones_per_radio: int = 1,
-           start: bool = True) -> LogAttachment:
+           time_scale: float = 1.0, start: bool = True) -> LogAttachment:
     """Plan (against the drone's TOC unless ``plan`` is given), add and start the log blocks of
     ``scf`` (a cflib ``SyncCrazyflie`` or ``Crazyflie``) and record them as ``drone``.
-    Missing TOC variables are reported on ``/events`` (type ``log-missing``), not fatal."""
+    ``time_scale``: simulator speed (its packets per wall second grow with it).  Missing TOC
+    variables are reported on ``/events`` (type ``log-missing``), not fatal."""
     cf = getattr(scf, "cf", scf)
     if plan is None:
         plan = logplan.plan_logging(needs, available=logplan.toc_types(cf.log.toc),
-                                    drones_per_radio=drones_per_radio)
+                                    drones_per_radio=drones_per_radio, time_scale=time_scale)
     attachment = LogAttachment(recorder, drone, plan)
     if recorder is not None and plan.missing:
         recorder.event("log-missing", drone, "; ".join(plan.missing))

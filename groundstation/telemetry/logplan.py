@@ -193,6 +193,7 @@ def plan_logging(
     radio_packets_per_s: float = RADIO_PACKETS_PER_S,
     log_share: float = LOG_SHARE,
     available: Mapping[str, str] | None = None,
+    time_scale: float = 1.0,
 ) -> LogPlan:
     """Plan log blocks for one drone.
 
@@ -205,7 +206,9 @@ def plan_logging(
     needs = dict(flight_needs() if needs is None else needs)
     if drones_per_radio < 1:
         raise LogPlanError("drones_per_radio must be at least 1")
-    budget = radio_packets_per_s * log_share / drones_per_radio
+    if not time_scale > 0:
+        raise LogPlanError("time_scale must be positive")
+    budget = radio_packets_per_s * log_share / (drones_per_radio * max(1.0, time_scale))
     groups, missing, seen = [], [], set()
     for need, rate in needs.items():
         if not rate > 0:
