@@ -11,6 +11,7 @@ from trajectories.geometry import Box
 from trajectories.minsnap import (
     SNAP_GRAM,
     allocate_durations,
+    colliding_pieces,
     hermite_pieces,
     insert_waypoints,
     kinematic_ratios,
@@ -231,3 +232,18 @@ def test_repair_gives_up():
     always = lambda traj: np.ones(traj.n_pieces, dtype=bool)  # noqa: E731
     with pytest.raises(ValueError, match="rounds"):
         repair_until_clear(w, [1.0], None, always, lambda tr: np.zeros(tr.n_pieces), max_rounds=3)
+
+
+def test_colliding_pieces_flags_obstacles_and_arena():
+    w = np.array([[0.0, 0, 1, 0], [2, 0, 1, 0], [2, 2, 1, 0]])
+    traj = minimum_snap(w, [2.0, 2.0])
+    wall = Box([0.9, -0.5, 0.0], [1.1, 0.5, 2.0])  # across the first leg only
+    np.testing.assert_array_equal(colliding_pieces(traj, [wall]), [True, False])
+    arena = Box([-0.5, -0.5, 0.0], [2.5, 1.5, 2.0])  # the second leg ends outside it
+    np.testing.assert_array_equal(colliding_pieces(traj, (), arena), [False, True])
+    near = Box([0.9, 0.3, 0.0], [1.1, 0.5, 2.0])  # beside the first leg
+    t = np.linspace(0.0, 2.0, 20001)
+    gap = near.signed_distance(traj.evaluate(t).position).min()
+    assert gap > 0.1 and not colliding_pieces(traj, [near]).any()
+    np.testing.assert_array_equal(colliding_pieces(traj, [near], clearance=gap - 1e-3), [0, 0])
+    np.testing.assert_array_equal(colliding_pieces(traj, [near], clearance=gap + 1e-3), [1, 0])

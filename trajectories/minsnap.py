@@ -27,13 +27,14 @@ Two solvers of the same problem:
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from fractions import Fraction
 from math import factorial
 
 import numpy as np
 from scipy.linalg import solve, solveh_banded
 
+from trajectories.geometry import Box
 from trajectories.polynomial import N_COEFFS, PiecewisePolynomial
 
 RATIO_TOLERANCE = 1.0  # ratio_fn values <= this are feasible
@@ -308,6 +309,17 @@ def allocate_durations(
     return np.maximum(np.where(d >= ramp, cruise, short), min_duration)
 
 
+def _piece_samples(
+    traj: PiecewisePolynomial, dt: float, max_samples: int
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(piece (N,), first sample of each piece (P,), local time (N,) s), ends included."""
+    counts = np.clip(np.ceil(traj.durations / dt).astype(int), 1, max_samples) + 1
+    piece = np.repeat(np.arange(traj.n_pieces), counts)
+    first = np.concatenate([[0], np.cumsum(counts)[:-1]])
+    tau = (np.arange(piece.size) - first[piece]) / (counts[piece] - 1) * traj.durations[piece]
+    return piece, first, tau
+
+
 def kinematic_ratios(
     traj: PiecewisePolynomial,
     max_speed: float,
@@ -319,11 +331,7 @@ def kinematic_ratios(
 
     Sampled every <= dt s including both ends (at most ``max_samples`` a piece).
     """
-    counts = np.clip(np.ceil(traj.durations / dt).astype(int), 1, max_samples) + 1
-    piece = np.repeat(np.arange(traj.n_pieces), counts)
-    first = np.concatenate([[0], np.cumsum(counts)[:-1]])
-    frac = (np.arange(piece.size) - first[piece]) / (counts[piece] - 1)
-    tau = frac * traj.durations[piece]
+    piece, first, tau = _piece_samples(traj, dt, max_samples)
     c = traj.coefficients[:, :3, :]  # (P, 3, 8)
     k = np.arange(N_COEFFS)
     vel_c = c[:, :, 1:] * k[1:]  # (P, 3, 7)
@@ -499,3 +507,33 @@ def repair_until_clear(
             return traj
         w, t, s = insert_waypoints(w, traj.durations, s, bad, polyline)
     raise ValueError(f"pieces still cut obstacles or leave the arena after {max_rounds} rounds")
+
+
+def sample_pieces(
+    traj: PiecewisePolynomial, dt: float = 0.01, max_samples: int = 4000
+) -> tuple[np.ndarray, np.ndarray]:
+    """(piece index (N,), positions (N, 3) m): every <= dt s within each piece, both ends."""
+    piece, _, tau = _piece_samples(traj, dt, max_samples)
+    powers = tau[:, None] ** np.arange(N_COEFFS)
+    return piece, np.einsum("nai,ni->na", traj.coefficients[piece, :3], powers)
+
+
+def colliding_pieces(
+    traj: PiecewisePolynomial,
+    obstacles: Sequence[Box] = (),
+    arena: Box | None = None,
+    dt: float = 0.01,
+    clearance: float = 0.0,
+) -> np.ndarray:
+    """(P,) bool: pieces that come within ``clearance`` m of an obstacle or leave the arena.
+
+    A ready ``is_bad`` for `repair_until_clear` (pass obstacles already inflated
+    by the drone's radius, or use ``clearance``).
+    """
+    piece, p = sample_pieces(traj, dt)
+    bad = np.zeros(p.shape[0], dtype=bool)
+    for box in obstacles:
+        bad |= box.signed_distance(p) < clearance
+    if arena is not None:
+        bad |= ~arena.contains(p)
+    return np.bincount(piece[bad], minlength=traj.n_pieces) > 0
