@@ -118,7 +118,7 @@ def preflight(drones: Sequence[FlightDrone], limits: PreflightLimits,
         vbat = v.get("pm.vbat")
         if vbat is not None and vbat < limits.min_battery:
             problems.append(f"{d.name}: battery {vbat:.2f} V below {limits.min_battery} V")
-        variance = max(v.get(f"kalman.varP{a}", 0.0) for a in "XYZ")
+        variance = max(v.get(f"kalman.var{a}", 0.0) for a in "XYZ")
         if variance > limits.max_position_variance:
             problems.append(f"{d.name}: estimator not converged (position variance "
                             f"{variance:.2e} m² > {limits.max_position_variance:.0e})")

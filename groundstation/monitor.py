@@ -18,7 +18,7 @@ from cflib.crazyflie.log import LogConfig
 
 STATE_VARIABLES = ("stateEstimate.x", "stateEstimate.y", "stateEstimate.z",
                    "ctrltarget.x", "ctrltarget.y", "ctrltarget.z")
-HEALTH_VARIABLES = ("pm.vbat", "kalman.varPX", "kalman.varPY", "kalman.varPZ")
+HEALTH_VARIABLES = ("pm.vbat", "kalman.varX", "kalman.varY", "kalman.varZ")  # position variances
 TIMESTAMP_WRAP = 1 << 24  # log timestamps are 24-bit milliseconds
 
 

@@ -2,13 +2,13 @@
 
 import numpy as np
 import pytest
-from trajectories.ordering import Job
 
 from groundstation.missionfile import load_mission
 from trajectories.feasibility import check_separation, check_trajectory
 from trajectories.geometry import Box, clearance
 from trajectories.limits import Limits
 from trajectories.mission import Mission
+from trajectories.ordering import Job
 from trajectories.packing import pack, unpack_compressed, unpack_poly4d
 from trajectories.planner import plan_mission
 
@@ -40,13 +40,13 @@ def test_single_drone_example_is_feasible_and_visits_in_priority_order():
 
 def test_dwell_holds_still_for_its_duration():
     mission = load_mission("examples/single_drone.toml")
-    drone = plan_mission(mission).drones[0]
-    traj = drone.trajectory
-    job = mission.jobs[0]  # dwell 1.0 s
-    t = np.linspace(0, traj.duration, 20001)
-    near = np.linalg.norm(traj.evaluate(t).position - job.position, axis=1) < 1e-4
-    held = np.diff(t)[0] * near.sum()
-    assert held == pytest.approx(job.dwell, abs=0.01)
+    traj = plan_mission(mission).drones[0].trajectory
+    for job in (j for j in mission.jobs if j.dwell > 0):
+        # one piece of exactly the dwell time, constant at the job
+        held = [k for k in range(traj.n_pieces)
+                if np.allclose(traj.coefficients[k, :3, 0], job.position, atol=1e-9)
+                and np.allclose(traj.coefficients[k, :3, 1:], 0.0, atol=1e-9)]
+        assert [traj.durations[k] for k in held] == [pytest.approx(job.dwell)]
 
 
 def test_four_drone_example_splits_jobs_and_keeps_separation():

@@ -152,11 +152,26 @@ def trajectory_for_tour(tour: Tour, mission: Mission,
     durations = allocate_durations(waypoints, limits.max_speed, limits.max_acceleration)
     fixed = np.asarray(fixed, dtype=float)
     durations = np.where(np.isnan(fixed), durations, fixed)
-    return repair_until_clear(
+    traj = repair_until_clear(
         waypoints, durations, stops,
         is_bad=_bad_pieces(mission.inflated_obstacles(), mission.flight_arena()),
         ratio_fn=lambda traj: piece_ratios(traj, limits, model),
     )
+    return _pin_dwells(traj, fixed[~np.isnan(fixed)])
+
+
+def _pin_dwells(traj: PiecewisePolynomial, dwells: np.ndarray) -> PiecewisePolynomial:
+    """Give the hold pieces back their exact dwell times after stretching.
+
+    A dwell is a constant piece between two rest knots; rest knots decouple the
+    minimum-snap problem, so its duration changes nothing else.
+    """
+    constant = np.nonzero(np.all(np.abs(traj.coefficients[:, :, 1:]) < 1e-12, axis=(1, 2)))[0]
+    if constant.size != dwells.size:
+        return traj  # repair merged or split a hold: keep the (longer, still safe) times
+    durations = traj.durations.copy()
+    durations[constant] = dwells
+    return PiecewisePolynomial(durations, traj.coefficients)
 
 
 def _check(name: str, traj: PiecewisePolynomial, mission: Mission,

@@ -9,7 +9,13 @@ import click
 
 from groundstation.cli.errors import SafetyRefusal
 from groundstation.cli.fly import flight_options, report, run_flight, stderr
-from groundstation.cli.plan import load_any_mission, make_plan, plan_table, report_violations
+from groundstation.cli.plan import (
+    check_limits,
+    load_any_mission,
+    make_plan,
+    plan_table,
+    report_violations,
+)
 
 
 @click.command("mission")
@@ -34,6 +40,7 @@ def command(mission_path, output, force, swarm_spec, log_path, fmt, seed, skip_c
     together, and a per-drone table reports tracking error and start skew.
     """
     mission = load_any_mission(mission_path, None, None, None)
+    check_limits(mission)
     with stderr.status(f"planning {len(mission.jobs)} jobs for {mission.drone_count} drone(s)"):
         plan = make_plan(mission, seed)
     stderr.print(plan_table(plan))

@@ -17,7 +17,8 @@ from trajectories.geometry import Box
 from trajectories.limits import Limits
 from trajectories.mission import Mission
 
-stderr = Console(stderr=True)
+# a wide table even when stderr is a pipe or a CI log (rich assumes 80 columns there)
+stderr = Console(stderr=True, width=None if sys.stderr.isatty() else 120)
 
 
 def _parse_origin(text: str | None) -> tuple[float, float, float] | None:
@@ -58,7 +59,6 @@ def load_any_mission(mission_path: str | None, waypoints: str | None, origin: st
 def make_plan(mission: Mission, seed: int):
     """Run the planner; impossible problems (job in an obstacle, no path) are input errors."""
     from trajectories.ordering import OrderingError
-
     from trajectories.planner import plan_mission
 
     try:
@@ -68,23 +68,38 @@ def make_plan(mission: Mission, seed: int):
 
 
 def plan_table(plan) -> Table:
-    table = Table(title=f"plan: {plan.mission.name}", title_style="bold")
-    for col in ("drone", "order", "length m", "duration s", "delay s", "speed m/s",
-                "accel m/s²", "thrust N", "rate rad/s", "tilt °", "format", "bytes", "ok"):
-        table.add_column(col, justify="left" if col in ("drone", "order", "format") else "right")
+    """Per drone: jobs in order, length, duration, peaks, on-board format."""
+    table = Table(title=f"plan: {plan.mission.name}", title_style="bold", pad_edge=False)
+    table.add_column("drone")
+    table.add_column("order", no_wrap=True, overflow="ellipsis", max_width=16)
+    for col in ("m", "s", "wait s", "m/s", "m/s²", "N", "rad/s", "tilt°", "bytes", "fmt", "ok"):
+        table.add_column(col, justify="right", no_wrap=True)
     for d in plan.drones:
-        peaks = d.feasibility.peaks
-        order = " ".join(str(i) for i in d.order)
+        p = d.feasibility.peaks
         table.add_row(
-            d.name, order if len(order) < 40 else order[:37] + "...",
-            f"{d.path_length:.2f}", f"{d.duration:.2f}", f"{d.departure_delay:.1f}",
-            f"{peaks.get('speed', 0):.2f}", f"{peaks.get('acceleration', 0):.2f}",
-            f"{peaks.get('thrust', 0):.3f}", f"{peaks.get('body_rate', 0):.2f}",
-            f"{peaks.get('tilt_deg', 0):.1f}", str(d.packing.get("format")),
+            d.name, " ".join(str(i) for i in d.order),
+            f"{d.path_length:.1f}", f"{d.duration:.1f}", f"{d.departure_delay:.1f}",
+            f"{p.get('speed') or 0:.2f}", f"{p.get('acceleration') or 0:.1f}",
+            f"{p.get('thrust') or 0:.2f}", f"{p.get('body_rate') or 0:.1f}",
+            f"{p.get('tilt_deg') or 0:.0f}",
             str(d.packing.get("bytes", "-")),
+            {"poly4d": "p4d", "compressed": "cmp"}.get(d.packing.get("format"), "-"),
             "[green]yes[/]" if d.feasibility.ok else "[red]NO[/]",
         )
+    table.caption = ("m: path length, s: duration, wait: departure delay for separation; "
+                     "peaks of speed, acceleration, thrust, body rate, tilt")
     return table
+
+
+def check_limits(mission: Mission) -> None:
+    """Refuse limits no Crazyflie can meet before planning anything (exit 3)."""
+    from firmware_params.model import CRAZYFLIE_2 as model
+
+    if mission.limits.max_thrust <= model.hover_thrust:
+        raise SafetyRefusal(
+            f"[limits].max_thrust = {mission.limits.max_thrust:g} N is below the hover thrust "
+            f"m g = {model.hover_thrust:.3f} N: no trajectory can respect it. Raise it (rotor "
+            f"saturation is {model.max_thrust:.2f} N; 0.5 N leaves a margin).")
 
 
 def report_violations(plan, console: Console = stderr, most: int = 12) -> None:
@@ -123,6 +138,7 @@ def command(mission_path, waypoints, origin, drones, output, seed, force, as_jso
     table; --force writes it anyway.  Input errors exit 2.
     """
     mission = load_any_mission(mission_path, waypoints, origin, drones)
+    check_limits(mission)
     with stderr.status(f"planning {len(mission.jobs)} jobs for {mission.drone_count} drone(s)"):
         plan = make_plan(mission, seed)
     document = plan.to_json(mission_path or waypoints or "")

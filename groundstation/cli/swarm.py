@@ -25,7 +25,7 @@ def drone_status(name: str, scf, monitor: DroneMonitor, link_quality: float | No
         states = scf.cf.supervisor.read_state_list()
     except Exception:  # old firmware or link gone
         states = []
-    variance = max((v.get(f"kalman.varP{a}", np.nan) for a in "XYZ"), default=np.nan)
+    variance = max((v.get(f"kalman.var{a}", np.nan) for a in "XYZ"), default=np.nan)
     return {"name": name, "uri": scf.cf.link_uri, "link_quality": link_quality,
             "battery": v.get("pm.vbat"), "position": monitor.position().round(3).tolist(),
             "position_variance": None if np.isnan(variance) else float(variance),
