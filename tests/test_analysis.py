@@ -75,7 +75,7 @@ def test_battery_estimator_motor_and_link_numbers(recorded):
         vbat = d.vbat[idx]
         assert row["battery_min"] == pytest.approx(vbat.min())
         log_ns = d.time_ms[idx].astype(np.int64) * 1_000_000
-        before = log_ns <= max(events["start"], log_ns[0] + 1_000_000_000)
+        before = log_ns <= events["takeoff"]  # resting voltage: before take-off
         assert row["battery_sag"] == pytest.approx(np.median(vbat[before]) - vbat.min())
         assert row["variance_peak"] == pytest.approx(d.variance[idx].max())
         sel = (log_ns >= events["start"]) & (log_ns <= events["land"])

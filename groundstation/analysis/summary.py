@@ -49,7 +49,7 @@ class DroneSummary:
     start_source: str | None = None  # "event", "plan-fit", "setpoint"
     battery_start: float | None = None  # V
     battery_min: float | None = None  # V
-    battery_sag: float | None = None  # V
+    battery_sag: float | None = None  # V, resting (before take-off) minus minimum
     variance_peak: float | None = None  # m², max of kalman.varP{X,Y,Z}
     motor_saturation: float | None = None  # share of motor samples with a motor at full scale
     log_received: int | None = None
@@ -221,7 +221,9 @@ def _battery(flight: Flight, drone: str, out: DroneSummary, window) -> None:
     ok = np.isfinite(v)
     if not ok.any():
         return
-    before = ok & (t <= max(window[0], t[ok][0] + 1.0))
+    takeoff = _events(flight, "takeoff", drone)
+    rest = takeoff[0] if takeoff else t[ok][0] + 1.0  # on the ground, motors idle
+    before = ok & (t <= rest)
     out.battery_start = float(np.median(v[before] if before.any() else v[ok][:5]))
     out.battery_min = float(v[ok].min())
     out.battery_sag = out.battery_start - out.battery_min
