@@ -2,6 +2,13 @@
 (plot), CSV/MAVLink export and recovery of truncated files (export)."""
 
 from groundstation.analysis.reader import Flight, read_flight
-from groundstation.analysis.summary import DroneSummary, summarise, summary
+from groundstation.analysis.summary import (
+    DroneSummary,
+    FlightSummary,
+    summarise,
+    summarize,
+    summary,
+)
 
-__all__ = ["DroneSummary", "Flight", "read_flight", "summarise", "summary"]
+__all__ = ["DroneSummary", "Flight", "FlightSummary", "read_flight", "summarise", "summarize",
+           "summary"]

@@ -275,21 +275,39 @@ def summarise(flight: Flight) -> list[DroneSummary]:
     return rows
 
 
-def summary(path: str) -> dict:
-    """``cf log summary`` as a JSON-ready dict: per drone, plus swarm-wide numbers."""
+@dataclass
+class FlightSummary:
+    """``cf log summary`` of one file: per-drone rows and swarm-wide numbers."""
+
+    file: str
+    drones: dict[str, DroneSummary]
+    events: int
+
+    @property
+    def max_start_skew(self) -> float | None:
+        skews = [r.start_skew for r in self.drones.values() if r.start_skew is not None]
+        return max(skews) if skews else None
+
+    @property
+    def worst_rmse(self) -> float | None:
+        return max((r.rmse for r in self.drones.values() if r.rmse is not None), default=None)
+
+    def to_json(self) -> dict:
+        return {"file": self.file, "drones": {n: r.to_json() for n, r in self.drones.items()},
+                "swarm": {"drones": len(self.drones), "max_start_skew": self.max_start_skew,
+                          "worst_rmse": self.worst_rmse, "events": self.events}}
+
+
+def summarize(path: str) -> FlightSummary:
+    """Read ``path`` and summarise every drone (see :func:`summarise_drone`)."""
     flight = read_flight(path, topics=_summary_topics(path), fields=SUMMARY_FIELDS)
     rows = summarise(flight)
-    skews = [r.start_skew for r in rows if r.start_skew is not None]
-    return {
-        "file": str(path),
-        "drones": {r.drone: r.to_json() for r in rows},
-        "swarm": {
-            "drones": len(rows),
-            "max_start_skew": max(skews) if skews else None,
-            "worst_rmse": max((r.rmse for r in rows if r.rmse is not None), default=None),
-            "events": len(flight.events),
-        },
-    }
+    return FlightSummary(str(path), {r.drone: r for r in rows}, len(flight.events))
+
+
+def summary(path: str) -> dict:
+    """``cf log summary`` as a JSON-ready dict: per drone, plus swarm-wide numbers."""
+    return summarize(path).to_json()
 
 
 def _summary_topics(path: str) -> list[str] | None:
