@@ -410,6 +410,9 @@ def stretch_until_feasible(
             raise ValueError("ratio_fn must return one finite ratio per piece")
         return traj, ratios
 
+    first, ratios = solve_ratio(t0)
+    if ratios.max() <= RATIO_TOLERANCE:
+        return first
     found = [_stretch_path(solve_ratio, t0, local, max_iterations) for local in (True, False)]
     feasible = [traj for traj, _ in found if traj is not None]
     if not feasible:
