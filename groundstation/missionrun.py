@@ -100,6 +100,25 @@ def match_drones(plan: dict[str, PiecewisePolynomial], swarm) -> dict[str, objec
     return {name: swarm[name] for name in plan}
 
 
+# recorder field -> the firmware name the flight code reads
+_MONITOR_NAMES = {"x": "stateEstimate.x", "y": "stateEstimate.y", "z": "stateEstimate.z",
+                  "sx": "ctrltarget.x", "sy": "ctrltarget.y", "sz": "ctrltarget.z",
+                  "vbat": "pm.vbat", "varX": "kalman.varX", "varY": "kalman.varY",
+                  "varZ": "kalman.varZ"}
+
+
+def feed_monitor(attachment, monitor: DroneMonitor) -> None:
+    """Drive ``monitor`` from a recorder attachment's decoded log blocks."""
+    def on_data(timestamp, _data, _config) -> None:
+        snapshot = attachment.snapshot()
+        monitor.on_data(timestamp, {firmware: snapshot[field]
+                                    for field, firmware in _MONITOR_NAMES.items()
+                                    if field in snapshot})
+
+    for config in attachment.configs:
+        config.data_received_cb.add_callback(on_data)
+
+
 class _TruthTracker:
     """Samples the simulator's true positions on its own clock, for errors and skew."""
 
@@ -147,11 +166,14 @@ def fly_mission(document: dict, swarm, connections, *, upload: Callable | None =
     for name, traj in plan.items():
         scf = connections[name]
         monitor = DroneMonitor(name)
-        monitor.start(scf.cf, available=log_toc_names(scf.cf))
-        if recorder is not None:
+        if recorder is None:
+            monitor.start(scf.cf, available=log_toc_names(scf.cf))
+        else:  # one set of log blocks: the recorder's feeds the monitor too (radio budget)
             from groundstation.telemetry.attach import attach
 
-            attachments.append(attach(recorder, scf, name, drones_per_radio=len(plan)))
+            attachment = attach(recorder, scf, name, drones_per_radio=len(plan))
+            feed_monitor(attachment, monitor)
+            attachments.append(attachment)
             t = np.linspace(0.0, traj.duration, 200)
             recorder.record_plan(name, traj.evaluate(t).position, duration=traj.duration)
         flight_drones.append(FlightDrone(

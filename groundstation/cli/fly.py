@@ -8,13 +8,11 @@ from contextlib import ExitStack
 from pathlib import Path
 
 import click
-from rich.console import Console
 from rich.table import Table
 
 from groundstation.cli.common import SwarmSpec, connect, open_swarm, swarm_options
+from groundstation.cli.console import stderr
 from groundstation.cli.errors import InputError, OperationalError
-
-stderr = Console(stderr=True)
 
 
 def read_plan(path: str) -> dict:

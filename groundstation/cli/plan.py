@@ -8,17 +8,14 @@ from pathlib import Path
 
 import click
 import numpy as np
-from rich.console import Console
 from rich.table import Table
 
+from groundstation.cli.console import stderr
 from groundstation.cli.errors import InputError, SafetyRefusal
 from groundstation.missionfile import MissionFileError, load_mission, load_waypoints
 from trajectories.geometry import Box
 from trajectories.limits import Limits
 from trajectories.mission import Mission
-
-# a wide table even when stderr is a pipe or a CI log (rich assumes 80 columns there)
-stderr = Console(stderr=True, width=None if sys.stderr.isatty() else 120)
 
 
 def _parse_origin(text: str | None) -> tuple[float, float, float] | None:
@@ -102,7 +99,7 @@ def check_limits(mission: Mission) -> None:
             f"saturation is {model.max_thrust:.2f} N; 0.5 N leaves a margin).")
 
 
-def report_violations(plan, console: Console = stderr, most: int = 12) -> None:
+def report_violations(plan, console=stderr, most: int = 12) -> None:
     violations = plan.violations
     for v in violations[:most]:
         console.print(f"[red]✗[/] {v.describe()}")

@@ -8,14 +8,12 @@ import time
 
 import click
 import numpy as np
-from rich.console import Console
 from rich.live import Live
 from rich.table import Table
 
 from groundstation.cli.common import SwarmSpec, connect, open_swarm, swarm_options
+from groundstation.cli.console import stderr
 from groundstation.monitor import DroneMonitor, log_toc_names
-
-stderr = Console(stderr=True)
 
 
 def drone_status(name: str, scf, monitor: DroneMonitor, link_quality: float | None) -> dict:
