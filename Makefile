@@ -14,7 +14,7 @@ $(STAMP): pyproject.toml
 
 demo: $(STAMP)
 	$(BIN)/cf mission examples/four_drones.toml --sim 4 --sim-speed 4 --log demo-flight.mcap
-	$(BIN)/cf log summary demo-flight.mcap
+	$(BIN)/cf log plot demo-flight.mcap -o demo-report.png
 
 test: $(STAMP)
 	$(BIN)/ruff check groundstation trajectories firmware_params tests bench

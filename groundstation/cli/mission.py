@@ -59,14 +59,14 @@ def command(mission_path, output, force, swarm_spec, log_path, fmt, seed, skip_c
 
 
 def _summary(log_path: str) -> None:
+    """The recorded flight's per-drone summary (``cf log summary``), after the flight table."""
+    from groundstation.analysis.summary import summary
+    from groundstation.cli.log import _summary_table
+
     try:
-        from groundstation.analysis.summary import summarize
-    except ImportError:
+        stderr.print(_summary_table(summary(log_path)))
+    except Exception as exc:  # the flight itself is done; say why there is no summary
+        stderr.print(f"[yellow]no log summary of {log_path}: {exc}[/]")
         return
-    try:
-        summary = summarize(log_path)
-    except Exception as exc:  # the flight itself succeeded; say why there is no summary
-        stderr.print(f"[yellow]no log summary: {exc}[/]")
-        return
-    stderr.print(f"flight log: {log_path} ({len(summary.drones)} drones); "
-                 f"`cf log summary {log_path}` for details, `cf log plot` for pictures")
+    stderr.print(f"flight log: {log_path} (opens in Foxglove); pictures: "
+                 f"cf log plot {log_path} -o report.png")
