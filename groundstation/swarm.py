@@ -102,6 +102,14 @@ class Swarm:
     def uris(self) -> list[str]:
         return [d.uri for d in self.drones]
 
+    def group_mask(self, names: Sequence[str] | None = None) -> int:
+        """High-level commander mask reaching ``names`` (default: every drone): OR of 1 << group."""
+        chosen = self.drones if names is None else [self[n] for n in names]
+        mask = 0
+        for drone in chosen:
+            mask |= drone.group_mask
+        return mask
+
     def __getitem__(self, name: str) -> SwarmDrone:
         for drone in self.drones:
             if drone.name == name:

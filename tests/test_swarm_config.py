@@ -49,6 +49,7 @@ def test_all_settings_are_overridden_per_drone(tmp_path):
     assert (cf2.group, cf2.log_rate_hz, cf2.firmware_profile) == (0, 20.0, "mellinger")
     assert cf2.initial_position == (0.5, 0.0, 0.0)
     assert (cf1.group_mask, cf2.group_mask) == (0b10, 0b01)
+    assert swarm.group_mask() == 0b11 and swarm.group_mask(["cf1"]) == 0b10
     with pytest.raises(KeyError, match="cf3"):
         swarm["cf3"]
 
