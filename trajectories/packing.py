@@ -25,7 +25,9 @@ points (same curve on s = t/T in [0, 1]), picks per axis the lowest degree in
 {0, 1, 3, 7} that reproduces the piece to within a tenth of a quantum, rounds
 to the nearest quantum (cflib truncates, which biases by up to a whole
 quantum) and reports the worst round-trip error of the decoded trajectory
-against the original.
+against the original.  The encoding is canonical: a piece that is exactly an
+integer-point curve of lower degree is stored at that degree, so packing the
+decoded trajectory again gives the same bytes.
 
 Durations quantise to milliseconds: the piece boundaries are rounded on the
 *cumulative* time line (no drift over many pieces) and every piece keeps its
