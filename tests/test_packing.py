@@ -153,6 +153,39 @@ def test_compressed_byte_layout_of_known_pieces():
     assert data[33:] == packing.TERMINATOR and len(data) == 36
 
 
+def test_compressed_bytes_match_cflibs_own_packer_on_exact_values():
+    # on control points cflib's truncation cannot spoil (multiples of 1/8 m), cflib's
+    # CompressedStart/CompressedSegment and our packer must write the same bytes
+    from cflib.crazyflie.mem import CompressedSegment, CompressedStart
+
+    rng = np.random.default_rng(42)
+    start = rng.integers(-16, 17, 3) / 8.0
+    ours_pieces, theirs = [], bytearray(CompressedStart(*start, 0.0).pack())
+    prev = start.copy()
+    for _ in range(12):
+        duration = int(rng.integers(100, 3000)) / 1000.0
+        axes, elements = [], []
+        for axis in range(3):
+            degree = int(rng.choice([0, 1, 3, 7]))
+            while True:
+                points = rng.integers(-16, 17, degree) / 8.0
+                coeffs = bezier_to_power(np.concatenate([[prev[axis]], points]), duration)
+                if degree == 0 or packing._exact_encoding(
+                    coeffs * duration ** np.arange(8) * 1000, prev[axis] * 1000
+                )[0] == (0, 1, 2, 3)[(0, 1, 3, 7).index(degree)]:
+                    break  # not accidentally of lower degree
+            axes.append(coeffs)
+            elements.append(list(points))
+            if degree:
+                prev[axis] = points[-1]
+        axes.append(np.zeros(8))
+        ours_pieces.append((duration, np.array(axes)))
+        theirs += CompressedSegment(duration, *elements, []).pack()
+    traj = PiecewisePolynomial(np.array([d for d, _ in ours_pieces]),
+                               np.array([c for _, c in ours_pieces]))
+    assert pack_compressed(traj).data == bytes(theirs) + packing.TERMINATOR
+
+
 def test_rounds_to_nearest_not_truncates():
     traj = hold(np.array([0.0019, -0.0019, 0.0014]), math.radians(0.29), 1.0)
     assert struct.unpack_from("<hhhh", pack_compressed(traj).data, 0) == (2, -2, 1, 3)
