@@ -107,6 +107,17 @@ def test_poly4d_byte_layout():
     np.testing.assert_array_equal(values[4:8], traj.coefficients[0, 0, 4:].astype(np.float32))
 
 
+def test_poly4d_bytes_match_cflibs_own_packer():
+    from cflib.crazyflie.mem import Poly4D
+
+    traj = continuous_bezier_traj(np.random.default_rng(4), [0.5, 1.25, 2.0])
+    theirs = b"".join(
+        bytes(Poly4D(float(d), *(Poly4D.Poly(list(map(float, c[a]))) for a in range(4))).pack())
+        for d, c in zip(traj.durations, traj.coefficients, strict=True)
+    )
+    assert pack_poly4d(traj) == theirs
+
+
 @given(trajectories)
 def test_poly4d_round_trip_is_float32_exact(traj):
     data = pack_poly4d(traj)
