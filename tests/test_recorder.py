@@ -119,6 +119,19 @@ def test_producers_never_wait_for_the_writer(tmp_path):
     assert xs == [float(k) for k in range(2000)]
 
 
+def test_a_bad_sample_is_skipped_with_a_warning_not_the_whole_log(tmp_path):
+    rec = FlightRecorder(str(tmp_path / "bad.mcap"), ["cf1"], time_base="drone")
+    rec.record_state("cf1", 10, {"x": 1.0, "y": 0.0, "z": 0.0})
+    rec.record_state("cf9", 20, {"x": 1.0, "y": 0.0, "z": 0.0})  # not a drone of this log
+    rec.record_state("cf1", 30, {"x": 2.0, "y": 0.0, "z": 0.0})
+    with pytest.warns(RuntimeWarning, match="1 sample"):
+        rec.close()
+    assert isinstance(rec.error, KeyError)
+    _summary, messages = _messages(tmp_path / "bad.mcap")
+    assert [json.loads(m.data)["x"] for _s, c, m in messages if c.topic == "/cf1/state"] == [
+        1.0, 2.0]
+
+
 def test_host_time_base_offsets_each_drone_at_its_first_packet(tmp_path):
     now = [1_700_000_000_000_000_000]
     rec = FlightRecorder(str(tmp_path / "h.mcap"), ["cf1", "cf2"], clock=lambda: now[0])

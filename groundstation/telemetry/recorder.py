@@ -21,6 +21,7 @@ import math
 import queue
 import threading
 import time
+import warnings
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 
@@ -211,7 +212,8 @@ class FlightRecorder:
         self._queue.put((_FLUSH,))
 
     def close(self, timeout: float = 10.0) -> None:
-        """Drain the queue, finish the file (summary and index). Idempotent."""
+        """Drain the queue, finish the file (summary and index). Idempotent.  Samples the
+        writer could not encode (e.g. an unknown drone) are skipped with a warning."""
         if self._closed:
             return
         self._closed = True
@@ -221,8 +223,14 @@ class FlightRecorder:
             raise TimeoutError(f"MCAP writer did not finish {self.path} within {timeout} s")
         self._writer.finish()
         self._stream.close()
-        if self._error is not None:
-            raise RuntimeError(f"MCAP writer failed: {self._error}") from self._error
+        if self._error is not None:  # the log is complete apart from those samples
+            warnings.warn(f"{self.path}: {self.stats.dropped_bad} sample(s) not recorded, first "
+                          f"error: {self._error!r}", RuntimeWarning, stacklevel=2)
+
+    @property
+    def error(self) -> BaseException | None:
+        """The first error the writer met (its sample was skipped), if any."""
+        return self._error
 
     def __enter__(self) -> FlightRecorder:
         return self
