@@ -234,3 +234,55 @@ def test_plans_that_do_not_fit_are_refused_before_any_traffic():
     both = pack_plans({"cf1": [big, big]})["cf1"]
     assert [p.format for p in both] == ["compressed", "compressed"]
     assert [p.format for p in pack_plans({"cf1": [big]})["cf1"]] == ["poly4d"]
+
+
+class SilentMem:
+    """cflib's Memory surface (callbacks, queues) with requests that are never answered."""
+
+    def __init__(self):
+        import threading
+
+        from cflib.utils.callbacks import Caller
+
+        self.mem_write_cb, self.mem_write_failed_cb = Caller(), Caller()
+        self.mem_read_cb, self.mem_read_failed_cb = Caller(), Caller()
+        self._write_requests_lock = threading.Lock()
+        self._write_requests, self._read_requests = {}, {}
+        self.answer = None  # callable(memory, addr, data) answering immediately, or None
+
+    def write(self, memory, addr, data, flush_queue=False):
+        self._write_requests.setdefault(memory.id, []).append(addr)
+        if self.answer:
+            self._write_requests[memory.id].pop(0)
+            self.mem_write_cb.call(memory, addr)
+
+    def read(self, memory, addr, length):
+        self._read_requests[memory.id] = addr
+        if self.answer:
+            del self._read_requests[memory.id]
+            self.mem_read_cb.call(memory, addr, bytes(length))
+
+
+def test_timed_memory_times_out_withdraws_and_adapts():
+    import threading
+    from types import SimpleNamespace
+
+    from groundstation.upload import MIN_TIMEOUT, TimedMemory
+
+    mem = SilentMem()
+    timer = threading.Timer(60, lambda: None)
+    cf = SimpleNamespace(mem=mem, _answer_patterns={(0x4E, 3, 0, 0, 0, 0): timer})
+    memory = TimedMemory(cf, SimpleNamespace(id=3, size=4096), "cf1", max_timeout=0.2)
+    with pytest.raises(TimeoutError, match="write at 0 not acknowledged within 0.2 s"):
+        memory.write(0, b"x" * 24)
+    assert mem._write_requests == {} and cf._answer_patterns == {}  # withdrawn
+    assert timer.finished.is_set()  # cflib's resend timer cancelled
+    with pytest.raises(TimeoutError):
+        memory.read(0, 24)
+    assert mem._read_requests == {}
+    mem.answer = True
+    for _ in range(50):
+        assert memory.read(24, 24) == bytes(24)
+    assert MIN_TIMEOUT <= memory.timeout < 0.2  # fast answers shrink the timeout to the floor
+    memory.close()
+    assert not mem.mem_read_cb.callbacks and not mem.mem_write_cb.callbacks
