@@ -21,6 +21,7 @@ import numpy as np
 
 DP_BUDGET = 6_000_000  # sum over classes of 2^n n^2 at which DP is still well under 50 ms
 _EPS = 1e-10
+SLACK = 1.0  # with >= 5 kicks per job: accept kicked tours up to a mean leg worse
 
 
 class OrderingError(ValueError):
@@ -316,7 +317,7 @@ def _move_segment(seq: np.ndarray, s: int, length: int, g: int, rev: bool) -> np
 
 def default_kicks(n: int) -> int:
     """Double-bridge kicks of `local_search_order` for n jobs (fixed, so results are seeded)."""
-    return int(np.clip(3 * n, 50, 300))
+    return int(np.clip(10 * n, 100, 300))
 
 
 def local_search_order(
@@ -345,12 +346,17 @@ def local_search_order(
     rng = np.random.default_rng(seed)
     if not path.can_kick():
         return [int(v) - 1 for v in best[1:-1]]
-    for _ in range(default_kicks(path.n) if kicks is None else kicks):
-        trial, touched = path.kick(best, rng)
+    current, current_cost = best, best_cost
+    n_kicks = default_kicks(path.n) if kicks is None else kicks
+    slack = SLACK * best_cost / path.n if n_kicks >= 5 * path.n else 0.0
+    for _ in range(n_kicks):
+        trial, touched = path.kick(current, rng)
         active[:] = False
         active[touched] = True
         trial = path.descend(trial, active)
         trial_cost = path.cost(trial)
+        if trial_cost < current_cost + slack:
+            current, current_cost = trial, trial_cost
         if trial_cost < best_cost - _EPS:
             best, best_cost = trial, trial_cost
     return [int(v) - 1 for v in best[1:-1]]
