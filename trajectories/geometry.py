@@ -63,7 +63,7 @@ def segments_hit_box(p0: np.ndarray, p1: np.ndarray, box: Box, tol: float = 1e-9
     """
     a, b = np.atleast_2d(p0).astype(float), np.atleast_2d(p1).astype(float)
     d = b - a
-    with np.errstate(divide="ignore", invalid="ignore"):
+    with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
         inv = 1.0 / d
         t0 = (box.min + tol - a) * inv
         t1 = (box.max - tol - a) * inv
