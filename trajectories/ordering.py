@@ -236,9 +236,13 @@ def assign_jobs(
         raise OrderingError(f"speed must be positive, got {speed} m/s")
     paths = _prepare(st, jobs, obstacles, arena)
     fleet = _Fleet(paths, jobs, st.shape[0], return_to_start, speed)
-    best = None
+    best, seen = None, set()
     for split in (_greedy_split(fleet, len(jobs)), _nearest_split(fleet, len(jobs))):
         for candidate in (split, _balance(fleet, split, seed)):
+            key = tuple(frozenset(s) for s in candidate)
+            if key in seen:
+                continue
+            seen.add(key)
             seqs = [fleet.order(d, s, seed, quick=False) for d, s in enumerate(candidate)]
             times = sorted((fleet.time(d, s) for d, s in enumerate(seqs)), reverse=True)
             if best is None or times < best[0]:
