@@ -142,3 +142,13 @@ def test_impossible_inputs_raise_clear_errors() -> None:
         order_jobs(start, [Job([-1.0, 1.0, 1.0]), Job([1.0, 1.0, 1.0])], [wall], ARENA)
     with pytest.raises(OrderingError, match="dwell"):
         Job([0.0, 0.0, 1.0], dwell=-1.0)
+
+
+def test_drones_sealed_apart_each_get_the_jobs_they_can_reach() -> None:
+    wall = Box([-0.1, -2.5, -0.5], [0.1, 2.5, 2.5])
+    starts = np.array([[-1.5, 0.0, 0.5], [1.5, 0.0, 0.5]])
+    jobs = [Job([x, y, 1.0]) for x in (-1.0, 1.0, -0.5, 0.5) for y in (-1.0, 1.0)]
+    tours = assign_jobs(starts, jobs, [wall], ARENA)
+    for tour, side in zip(tours, (-1, 1), strict=True):
+        assert all(np.sign(jobs[k].position[0]) == side for k in tour.order)
+    assert sorted(k for t in tours for k in t.order) == list(range(len(jobs)))

@@ -71,11 +71,12 @@ def _prepare(
     points = np.concatenate((starts, np.array([j.position for j in jobs]).reshape(-1, 3)))
     graph.check(points, names)
     paths = graph.solve(points)
-    cut = ~np.isfinite(paths.cost[: len(starts), len(starts) :])
+    cut = ~np.isfinite(paths.cost[: len(starts), len(starts) :]).any(axis=0)
     if cut.any():
-        d, k = np.argwhere(cut)[0]
+        k = int(np.flatnonzero(cut)[0])
+        where = "start 0" if len(starts) == 1 else "any start"
         raise OrderingError(
-            f"no path from start {d} to job {k} at {jobs[k].position.tolist()}: "
+            f"no path from {where} to job {k} at {jobs[k].position.tolist()}: "
             "the obstacles close every way inside the arena"
         )
     return paths
