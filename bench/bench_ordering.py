@@ -1,0 +1,115 @@
+"""Visiting order: our solver (exact DP / iterated local search) vs the thesis's GA.
+
+Thesis Table 3.1 setting: 50 seeded random instances per N, points uniform in [1, 100]^2
+(z = 0), no priorities, Euclidean costs, here an open path from a fixed start (0, 0).  Both
+solvers get the same cost matrix.  The GA (bench/thesis_ga.py, Algorithm 1, p_max = 2N + 60,
+eps_h = 0.9, eps_d = 0.1) checks its stop rule (3.35) after a burn-in of 20 N generations and
+is capped at --gens-cap generations.  Gaps are to the better of the two tours per instance.
+Times: wall (median) and, for ours, process CPU time (median), which matters on a busy box.
+
+    .venv/bin/python bench/bench_ordering.py [--instances 50] [--gens-cap 1000]
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import time
+from functools import partial
+
+import numpy as np
+
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+
+from thesis_ga import thesis_ga  # noqa: E402
+
+from trajectories.tsp import local_search_order, path_cost, solve_order, uses_dp  # noqa: E402
+
+SIZES = (7, 10, 13, 20, 30, 50, 100)
+
+
+def instance(n: int, k: int) -> np.ndarray:
+    """Cost matrix (n+1, n+1): start (0, 0, 0) then n points uniform in [1, 100]^2, z = 0."""
+    rng = np.random.default_rng(1000 * n + k)
+    pts = np.zeros((n + 1, 3))
+    pts[1:, :2] = rng.uniform(1.0, 100.0, (n, 2))
+    return np.linalg.norm(pts[:, None] - pts[None], axis=-1)
+
+
+def timed(fn):
+    w, c = time.perf_counter(), time.process_time()
+    out = fn()
+    return out, time.perf_counter() - w, time.process_time() - c
+
+
+def run_size(n: int, instances: int, gens_cap: int, reference: int) -> dict:
+    rows = []
+    for k in range(instances):
+        cost = instance(n, k)
+        prio = np.ones(n, dtype=int)
+        ours, t_ours, cpu_ours = timed(partial(solve_order, cost, prio, seed=k))
+        ga_run = partial(thesis_ga, cost, seed=k, min_generations=20 * n, max_generations=gens_cap)
+        (ga, gens), t_ga, _ = timed(ga_run)
+        j_ours, j_ga = path_cost(cost, ours, False), path_cost(cost, ga, False)
+        ref = np.nan
+        if k < reference:
+            long = local_search_order(cost, prio, seed=10_000 + k, kicks=3000)
+            ref = min(j_ours, j_ga, path_cost(cost, long, False))
+        rows.append((t_ours, cpu_ours, t_ga, j_ours, j_ga, gens, ref))
+    r = np.array(rows)
+    best = np.minimum(r[:, 3], r[:, 4])
+    return {
+        "n": n,
+        "exact": uses_dp(np.ones(n)),
+        "ours_ms": 1e3 * np.median(r[:, 0]),
+        "ours_cpu_ms": 1e3 * np.median(r[:, 1]),
+        "ga_ms": 1e3 * np.median(r[:, 2]),
+        "ours_J": r[:, 3].mean(),
+        "ga_J": r[:, 4].mean(),
+        "ours_gap": 100 * np.mean(r[:, 3] / best - 1),
+        "ga_gap": 100 * np.mean(r[:, 4] / best - 1),
+        "ours_worst": 100 * np.max(r[:, 3] / best - 1),
+        "gens": r[:, 5].mean(),
+        "ref_gap": 100 * np.nanmean(r[:, 3] / r[:, 6] - 1) if reference else np.nan,
+    }
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--instances", type=int, default=50)
+    ap.add_argument("--gens-cap", type=int, default=1000, help="GA generation cap")
+    ap.add_argument(
+        "--reference", type=int, default=0, help="also compare the first K instances per N "
+        "with a 3000-kick local search (slow)"
+    )  # fmt: skip
+    ap.add_argument("--sizes", type=int, nargs="*", default=list(SIZES))
+    args = ap.parse_args()
+    print(
+        f"{args.instances} instances per N, GA burn-in 20N generations, cap {args.gens_cap}; "
+        f"load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores"
+    )
+    head = (
+        f"{'N':>4} {'exact':>5} {'ours ms':>8} {'ours cpu':>8} {'GA ms':>8} {'GA/ours':>7} "
+        f"{'ours J':>8} {'GA J':>8} {'ours gap%':>9} {'GA gap%':>8} {'ours max%':>9} {'GA gens':>7}"
+    )
+    if args.reference:
+        head += f" {'gap to ref%':>11}"
+    print(head)
+    start = time.perf_counter()
+    for n in args.sizes:
+        s = run_size(n, args.instances, args.gens_cap, args.reference)
+        line = (
+            f"{n:>4} {'DP' if s['exact'] else 'ILS':>5} {s['ours_ms']:>8.1f} "
+            f"{s['ours_cpu_ms']:>8.1f} {s['ga_ms']:>8.1f} {s['ga_ms'] / s['ours_ms']:>7.2f} "
+            f"{s['ours_J']:>8.1f} {s['ga_J']:>8.1f} {s['ours_gap']:>9.3f} {s['ga_gap']:>8.2f} "
+            f"{s['ours_worst']:>9.3f} {s['gens']:>7.0f}"
+        )
+        if args.reference:
+            line += f" {s['ref_gap']:>11.3f}"
+        print(line, flush=True)
+    print(f"total {time.perf_counter() - start:.0f} s wall")
+
+
+if __name__ == "__main__":
+    main()
