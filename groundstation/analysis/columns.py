@@ -122,8 +122,10 @@ def decode_fields(data: np.ndarray, starts: np.ndarray, length: int,
 
 
 def gather(data: np.ndarray, starts: np.ndarray, length: int) -> np.ndarray:
-    """(n, length) byte rows ``data[starts[i]:starts[i]+length]``."""
-    return data[starts[:, None] + np.arange(length)]
+    """(n, length) byte rows ``data[starts[i]:starts[i]+length]`` (one copy, no index grid)."""
+    if len(data) < length:
+        return np.zeros((0, length), dtype=np.uint8)
+    return np.lib.stride_tricks.sliding_window_view(data, length)[starts]
 
 
 def _num(value) -> float:

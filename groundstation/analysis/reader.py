@@ -9,6 +9,7 @@ sequentially up to the last complete record; ``cf log recover`` rewrites them pr
 
 from __future__ import annotations
 
+import io
 import json
 import struct
 from collections.abc import Iterable, Iterator
@@ -16,6 +17,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 import zstandard
+from mcap.data_stream import ReadDataStream
 from mcap.exceptions import McapError
 from mcap.reader import make_reader
 from mcap.records import Channel, Chunk, Message, Schema
@@ -198,12 +200,81 @@ def _gather_u64(data: np.ndarray, offsets: np.ndarray) -> np.ndarray:
     return colmod.gather(data, offsets, 8).copy().view("<u8").ravel()
 
 
-def _index_entries(stream, offset: int) -> np.ndarray:
-    """(n, 2) [log_time, record offset] of the MessageIndex record at ``offset``."""
-    stream.seek(offset)
-    head = stream.read(15)
-    (records_len,) = struct.unpack_from("<I", head, 11)
-    return np.frombuffer(stream.read(records_len), dtype="<u8").reshape(-1, 2)
+def _chunk_message_index(stream, index, channels: list[int]) -> dict[int, np.ndarray]:
+    """(n, 2) [log_time, record offset] per channel, from the chunk's message index records
+    (contiguous after the chunk: one read)."""
+    offsets = index.message_index_offsets
+    base = min(offsets.values())
+    stream.seek(base)
+    blob = stream.read(index.message_index_length)
+    out = {}
+    for cid in channels:
+        at = offsets[cid] - base
+        (records_len,) = struct.unpack_from("<I", blob, at + 11)
+        out[cid] = np.frombuffer(blob, dtype="<u8", count=records_len // 8,
+                                 offset=at + 15).reshape(-1, 2)
+    return out
+
+
+@dataclass
+class _ChunkIndex:
+    chunk_start_offset: int
+    message_index_length: int
+    message_index_offsets: dict[int, int]
+
+
+@dataclass
+class _Summary:
+    schemas: dict[int, Schema]
+    channels: dict[int, Channel]
+    chunk_indexes: list[_ChunkIndex]
+
+
+_OP_SCHEMA, _OP_CHANNEL, _OP_CHUNK_INDEX, _OP_FOOTER = 0x03, 0x04, 0x08, 0x02
+_MAGIC = b"\x89MCAP0\r\n"
+_OFFSET_ENTRY = np.dtype([("channel", "<u2"), ("offset", "<u8")])
+
+
+def _fast_summary(stream) -> _Summary | None:
+    """The summary section (schemas, channels, chunk indexes) parsed in bulk; None when the
+    file has no summary or it does not parse."""
+    stream.seek(0, 2)
+    size = stream.tell()
+    if size < 8 + 29 + 8:
+        return None
+    stream.seek(size - 8 - 29)
+    tail = stream.read(29 + 8)
+    if tail[-8:] != _MAGIC or tail[0] != _OP_FOOTER:
+        return None
+    summary_start, offset_start = struct.unpack_from("<QQ", tail, 9)
+    if summary_start == 0:
+        return None
+    end = offset_start or size - 8 - 29
+    stream.seek(summary_start)
+    blob = stream.read(end - summary_start)
+    out = _Summary({}, {}, [])
+    pos = 0
+    try:
+        while pos + 9 <= len(blob):
+            op = blob[pos]
+            (length,) = struct.unpack_from("<Q", blob, pos + 1)
+            body = pos + 9
+            if op == _OP_CHUNK_INDEX:
+                start, _clen, map_len = struct.unpack_from("<QQI", blob, body + 16)
+                entries = np.frombuffer(blob, _OFFSET_ENTRY, count=map_len // 10,
+                                        offset=body + 36)
+                (mi_len,) = struct.unpack_from("<Q", blob, body + 36 + map_len)
+                out.chunk_indexes.append(_ChunkIndex(
+                    start, mi_len, dict(zip(entries["channel"].tolist(),
+                                            entries["offset"].tolist(), strict=True))))
+            elif op in (_OP_SCHEMA, _OP_CHANNEL):
+                stream_ = ReadDataStream(io.BytesIO(blob[body:body + length]))
+                record = (Schema if op == _OP_SCHEMA else Channel).read(stream_)
+                (out.schemas if op == _OP_SCHEMA else out.channels)[record.id] = record
+            pos = body + length
+    except (struct.error, ValueError, McapError):
+        return None
+    return out
 
 
 _BATCH_BYTES = 8 << 20  # decompressed chunks are processed together, up to this size
@@ -227,8 +298,7 @@ def _read_indexed(stream, summary, collector: _Collector) -> None:
         channels = [cid for cid in index.message_index_offsets if cid in collector.columnar]
         if not channels:
             continue
-        entries = {cid: _index_entries(stream, index.message_index_offsets[cid])
-                   for cid in channels}
+        entries = _chunk_message_index(stream, index, channels)
         stream.seek(index.chunk_start_offset)
         chunk = next(iter(StreamReader(stream, skip_magic=True, emit_chunks=True).records))
         raw = _decompress(chunk, decompressor)
@@ -286,6 +356,19 @@ def _read_sequential(stream, wanted_topics: set[str] | None):
     return channels, topics
 
 
+def channel_topics(path: str) -> list[str] | None:
+    """The topics of an indexed file's channels (None without a readable summary)."""
+    with open(path, "rb") as stream:
+        summary = _fast_summary(stream)
+        if summary is None:
+            stream.seek(0)
+            try:
+                summary = make_reader(stream).get_summary()
+            except (McapError, EOFError, struct.error, ValueError):
+                return None
+        return None if summary is None else [c.topic for c in summary.channels.values()]
+
+
 def read_flight(path: str, topics: Iterable[str] | None = None,
                 fields: Iterable[str] | None = None) -> Flight:
     """Decode ``path``: all topics or only ``topics``; of the flat numeric topics all fields or
@@ -294,11 +377,13 @@ def read_flight(path: str, topics: Iterable[str] | None = None,
     with open(path, "rb") as stream:
         if stream.read(8) != b"\x89MCAP0\r\n":
             raise ValueError("not an MCAP file")
-        stream.seek(0)
-        try:
-            summary = make_reader(stream).get_summary()
-        except (McapError, EOFError, struct.error, ValueError):
-            summary = None
+        summary = _fast_summary(stream)
+        if summary is None:
+            stream.seek(0)
+            try:
+                summary = make_reader(stream).get_summary()
+            except (McapError, EOFError, struct.error, ValueError):
+                summary = None
         indexed = summary is not None and summary.chunk_indexes and all(
             ci.message_index_length > 0 for ci in summary.chunk_indexes)
         if indexed:

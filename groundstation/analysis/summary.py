@@ -18,7 +18,7 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
-from groundstation.analysis.reader import Flight, TopicData, read_flight
+from groundstation.analysis.reader import Flight, TopicData, channel_topics, read_flight
 
 MOTOR_MAX = 65535.0
 SATURATION_FRACTION = 0.98  # a motor command above this share of full scale counts as saturated
@@ -312,13 +312,8 @@ def summary(path: str) -> dict:
 
 def _summary_topics(path: str) -> list[str] | None:
     """Every topic but /tf (the bulk of the file, not needed for numbers)."""
-    from mcap.reader import make_reader
-
     try:
-        with open(path, "rb") as f:
-            s = make_reader(f).get_summary()
-        if s is None:
-            return None
-        return [c.topic for c in s.channels.values() if c.topic != "/tf"]
-    except Exception:  # noqa: BLE001 - damaged file: read everything sequentially
+        topics = channel_topics(path)
+    except OSError:
         return None
+    return None if topics is None else [t for t in topics if t != "/tf"]
