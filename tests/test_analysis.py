@@ -131,3 +131,21 @@ def test_fixed_width_columns_decode_exactly_like_json(values, with_int):
             got = cols[key]
             want = np.array([float(expected[i][key]) for i in sel])
             np.testing.assert_array_equal(got, want)
+
+
+def test_bulk_summary_parse_agrees_with_the_mcap_reader(recorded):
+    from groundstation.analysis.reader import _fast_summary
+
+    path = recorded[0]
+    with open(path, "rb") as f:
+        ours = _fast_summary(f)
+        f.seek(0)
+        theirs = make_reader(f).get_summary()
+    assert {c.id: c.topic for c in ours.channels.values()} == {
+        c.id: c.topic for c in theirs.channels.values()}
+    assert {s.id: s.name for s in ours.schemas.values()} == {
+        s.id: s.name for s in theirs.schemas.values()}
+    assert [(c.chunk_start_offset, c.message_index_length, c.message_index_offsets)
+            for c in ours.chunk_indexes] == [
+        (c.chunk_start_offset, c.message_index_length, c.message_index_offsets)
+        for c in theirs.chunk_indexes]
