@@ -7,6 +7,7 @@ start skew (simulator truth when there is one, telemetry otherwise).
 
 from __future__ import annotations
 
+import math
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -107,6 +108,13 @@ _MONITOR_NAMES = {"x": "stateEstimate.x", "y": "stateEstimate.y", "z": "stateEst
                   "varZ": "kalman.varZ"}
 
 
+def _sim_speed(swarm) -> float:
+    """Simulated seconds per wall second (1 for real drones; 1 when flat out: no pacing)."""
+    sim = getattr(swarm, "sim", None)
+    speed = float(sim.runner.speed) if sim is not None else 1.0
+    return speed if math.isfinite(speed) and speed > 0 else 1.0
+
+
 def feed_monitor(attachment, monitor: DroneMonitor) -> None:
     """Drive ``monitor`` from a recorder attachment's decoded log blocks."""
     def on_data(timestamp, _data, _config) -> None:
@@ -171,7 +179,8 @@ def fly_mission(document: dict, swarm, connections, *, upload: Callable | None =
         else:  # one set of log blocks: the recorder's feeds the monitor too (radio budget)
             from groundstation.telemetry.attach import attach
 
-            attachment = attach(recorder, scf, name, drones_per_radio=len(plan))
+            attachment = attach(recorder, scf, name, drones_per_radio=len(plan),
+                                time_scale=_sim_speed(swarm))
             feed_monitor(attachment, monitor)
             attachments.append(attachment)
             t = np.linspace(0.0, traj.duration, 200)

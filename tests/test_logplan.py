@@ -23,8 +23,8 @@ FULL = None  # the firmware's full TOC
 SIM_TOC = {f"stateEstimate.{n}": "float"
            for n in "x y z vx vy vz qw qx qy qz roll pitch yaw".split()}
 SIM_TOC |= {f"ctrltarget.{n}": "float" for n in "x y z vx vy vz".split()}
-SIM_TOC |= {"pm.vbat": "float", "pm.vbatMV": "uint16_t", "kalman.varPX": "float",
-            "kalman.varPY": "float", "kalman.varPZ": "float", "radio.rssi": "uint8_t"}
+SIM_TOC |= {"pm.vbat": "float", "pm.vbatMV": "uint16_t", "kalman.varX": "float",
+            "kalman.varY": "float", "kalman.varZ": "float", "radio.rssi": "uint8_t"}
 SIM_TOC |= {f"motor.m{i}": "uint16_t" for i in range(1, 5)}
 
 RAW_TYPES = st.sampled_from(sorted(logplan.TYPE_SIZES))

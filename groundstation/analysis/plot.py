@@ -108,7 +108,7 @@ def _estimator(ax, flight: Flight, rows) -> None:
         est = flight.get(drone, "estimator")
         if est is None or not len(est):
             continue
-        var = np.column_stack([est.column(n) for n in ("varPX", "varPY", "varPZ")])
+        var = np.column_stack([est.column(n) for n in ("varX", "varY", "varZ")])
         ax.semilogy(_t(flight, est), np.sqrt(np.nanmax(var, axis=1)) * 1000,
                     color=drone_color(i), lw=1.2)
         any_data = True

@@ -23,7 +23,7 @@ from groundstation.analysis.reader import Flight, TopicData, channel_topics, rea
 MOTOR_MAX = 65535.0
 SATURATION_FRACTION = 0.98  # a motor command above this share of full scale counts as saturated
 # the columns the summary reads (the flat topics' other fields are not decoded)
-SUMMARY_FIELDS = ("t", "x", "y", "z", "sx", "sy", "sz", "vbat", "varPX", "varPY", "varPZ",
+SUMMARY_FIELDS = ("t", "x", "y", "z", "sx", "sy", "sz", "vbat", "varX", "varY", "varZ",
                   "m1", "m2", "m3", "m4", "received", "dropped", "quality")
 
 
@@ -50,7 +50,7 @@ class DroneSummary:
     battery_start: float | None = None  # V
     battery_min: float | None = None  # V
     battery_sag: float | None = None  # V, resting (before take-off) minus minimum
-    variance_peak: float | None = None  # m², max of kalman.varP{X,Y,Z}
+    variance_peak: float | None = None  # m², max of kalman.var{X,Y,Z} (position variances)
     motor_saturation: float | None = None  # share of motor samples with a motor at full scale
     log_received: int | None = None
     log_dropped: int | None = None
@@ -233,7 +233,7 @@ def _estimator(flight: Flight, drone: str, out: DroneSummary) -> None:
     est = flight.get(drone, "estimator")
     if est is None or not len(est):
         return
-    cols = [est.column(n) for n in ("varPX", "varPY", "varPZ") if est.has(n)]
+    cols = [est.column(n) for n in ("varX", "varY", "varZ") if est.has(n)]
     if cols:
         peak = np.nanmax(np.column_stack(cols))
         out.variance_peak = None if not np.isfinite(peak) else float(peak)

@@ -77,8 +77,9 @@ def run_flight(document: dict, swarm_spec: SwarmSpec, *, log_path=None, fmt="aut
         if log_path is not None:
             from groundstation.telemetry.recorder import FlightRecorder
 
-            recorder = stack.enter_context(FlightRecorder(
-                log_path, list(connections), truth=swarm.sim is not None))
+            # the simulator's shared clock as time base for sims, the host clock for real drones
+            recorder = stack.enter_context(FlightRecorder.for_swarm(
+                log_path, swarm, list(connections)))
 
         def upload(conns, plan):
             return upload_plan(conns, plan, fmt=fmt, console=stderr)

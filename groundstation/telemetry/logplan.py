@@ -77,7 +77,7 @@ CATALOG: dict[str, tuple[tuple[LogVar, ...], ...]] = {
     "battery": (_vars("battery", "pm.vbatMV", "uint16_t", _MM, "vbat"),
                 _vars("battery", "pm.vbat", "FP16", 1.0, "vbat")),
     "battery_state": (_vars("battery", "pm.state", "int8_t", 1.0, "state"),),
-    "estimator": (_vars("estimator", "kalman.varPX varPY varPZ", "float"),),
+    "estimator": (_vars("estimator", "kalman.varX varY varZ", "float"),),
     "motors": (_vars("motors", "motor.m1 m2 m3 m4", "uint16_t"),),
     "link": (_vars("link", "radio.rssi", "uint8_t"),),
 }

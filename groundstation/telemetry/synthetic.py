@@ -127,7 +127,7 @@ def record(flight: list[SyntheticDrone], path: str | None, truth: bool = True,
             if k in bat:
                 rec.record_battery(d.name, ms, {"vbat": d.vbat[k]})
                 v = d.variance[k]
-                rec.record_estimator(d.name, ms, {"varPX": v[0], "varPY": v[1], "varPZ": v[2]})
+                rec.record_estimator(d.name, ms, {"varX": v[0], "varY": v[1], "varZ": v[2]})
                 m = d.motors[k]
                 rec.record_motors(d.name, ms, {f"m{i + 1}": m[i] for i in range(4)})
                 rec.record_link(d.name, ms, {"received": k + 1, "dropped": k // 100,
