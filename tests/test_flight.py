@@ -60,3 +60,71 @@ def test_eight_drones_fly_their_own_trajectories_in_sync():
     assert result.start_skew_ms < 5.0
     for d in result.drones:
         assert d.rmse < 0.05, (d.name, d.rmse)
+
+
+def _two_drone_flight(swarm, conns, on_event):
+    from groundstation.broadcast import SimBroadcaster
+    from groundstation.flight import FlightDrone, SwarmFlight
+    from groundstation.missionrun import upload_plan
+    from groundstation.monitor import DroneMonitor, log_toc_names
+
+    floors = [swarm[n].initial_position for n in ("cf1", "cf2")]
+    trajs = {n: _line(np.r_[f[:2], 0.5], np.r_[f[:2], 0.5] + [0.0, 1.0, 0.3], 3.0)
+             for n, f in zip(("cf1", "cf2"), floors, strict=True)}
+    upload_plan(conns, trajs, fmt="poly4d", show_progress=False)
+    drones = []
+    for n, traj in trajs.items():
+        monitor = DroneMonitor(n)
+        monitor.start(conns[n].cf, available=log_toc_names(conns[n].cf))
+        drones.append(FlightDrone(n, conns[n], traj, np.asarray(swarm[n].initial_position),
+                                  monitor, group_mask=swarm[n].group_mask))
+    return SwarmFlight(drones, SimBroadcaster(swarm.sim), on_event=on_event)
+
+
+@pytest.mark.timeout(120)
+def test_ctrl_c_lands_everyone_and_a_second_stops_the_motors():
+    floors = [[0.0, 0.0, 0.0], [1.0, 0.0, 0.0]]
+    with sim_swarm(2, initial_positions=floors, speed=4.0) as swarm, \
+            connect_all(swarm, timeout=30) as conns:
+        def interrupt_at_start(message):
+            if message.startswith("start"):
+                raise KeyboardInterrupt
+
+        report = _two_drone_flight(swarm, conns, interrupt_at_start).run()
+        assert report.interrupted
+        assert {o.status for o in report.outcomes.values()} == {"landed"}
+        z = swarm.sim.swarm.truth_position[:, 2]
+        assert np.all(z < 0.05)  # on the floor again
+
+        presses = []
+
+        def interrupt_twice(message):
+            if message.startswith("start") or (presses and message == "land"):
+                presses.append(message)
+                raise KeyboardInterrupt
+
+        report = _two_drone_flight(swarm, conns, interrupt_twice).run()
+        assert report.interrupted and len(presses) == 2
+        assert {o.status for o in report.outcomes.values()} == {"stopped"}
+        assert any("emergency stop" in m for _, m in report.events)
+
+
+@pytest.mark.timeout(120)
+def test_a_drone_that_fails_mid_flight_is_reported_and_the_others_land():
+    import threading
+
+    floors = [[0.0, 0.0, 0.0], [1.0, 0.0, 0.0]]
+    with sim_swarm(2, initial_positions=floors, speed=4.0) as swarm, \
+            connect_all(swarm, timeout=30) as conns:
+        def kill_cf1_after_start(message):
+            if message.startswith("start"):
+                def kill():
+                    with swarm.sim.runner.lock:
+                        swarm.sim.swarm.emergency_stop(0)
+                threading.Timer(0.3, kill).start()
+
+        report = _two_drone_flight(swarm, conns, kill_cf1_after_start).run()
+    assert report.outcomes["cf1"].status == "lost"
+    assert "off its setpoint" in report.outcomes["cf1"].message
+    assert report.outcomes["cf2"].status == "landed"
+    assert not report.ok
