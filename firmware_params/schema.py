@@ -24,6 +24,8 @@ from collections.abc import Iterator, Mapping
 from dataclasses import dataclass, field
 from types import MappingProxyType
 
+from firmware_params.naming import FirmwareName
+
 # C type -> (minimum, maximum) the type holds; FP16 is IEEE half precision.
 CTYPE_LIMITS: Mapping[str, tuple[float, float]] = MappingProxyType(
     {
@@ -40,7 +42,6 @@ CTYPE_LIMITS: Mapping[str, tuple[float, float]] = MappingProxyType(
         "double": (-math.inf, math.inf),
     }
 )
-FLOAT_CTYPES = frozenset({"FP16", "float", "double"})
 
 Value = int | float
 
@@ -50,7 +51,7 @@ class SchemaError(ValueError):
 
 
 @dataclass(frozen=True)
-class ParamSpec:
+class ParamSpec(FirmwareName):
     """One firmware parameter as ``cf`` knows it.
 
     ``choices`` maps the allowed integer values of an enumeration to their
@@ -71,22 +72,7 @@ class ParamSpec:
     unit: str = ""
 
     def __post_init__(self) -> None:
-        if self.ctype not in CTYPE_LIMITS:
-            raise ValueError(f"{self.name}: unknown C type {self.ctype!r}")
-        if self.name.count(".") != 1:
-            raise ValueError(f"{self.name}: expected 'group.name'")
-
-    @property
-    def group(self) -> str:
-        return self.name.split(".", 1)[0]
-
-    @property
-    def short_name(self) -> str:
-        return self.name.split(".", 1)[1]
-
-    @property
-    def is_float(self) -> bool:
-        return self.ctype in FLOAT_CTYPES
+        self.check_name_and_type(CTYPE_LIMITS)
 
     @property
     def bounds(self) -> tuple[float, float]:

@@ -26,8 +26,9 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, TypeVar
 
+from firmware_params.naming import FLOAT_CTYPES
 from firmware_params.profiles import Profile, load_profile
-from firmware_params.schema import CTYPE_LIMITS, FLOAT_CTYPES, SCHEMA, ParamSpec, Value
+from firmware_params.schema import CTYPE_LIMITS, SCHEMA, ParamSpec, Value
 
 OP_TIMEOUT = 2.0  # s per parameter read, write or store
 DRONE_TIMEOUT = 60.0  # s for one drone's whole push

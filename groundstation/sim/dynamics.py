@@ -22,25 +22,12 @@ import math
 import numpy as np
 
 from firmware_params.model import CRAZYFLIE_2, VehicleModel
+from trajectories.rotations import quaternion_multiply
 
+quat_multiply = quaternion_multiply  # Hamilton product (2.29)
 POS, VEL, QUAT, RATE = slice(0, 3), slice(3, 6), slice(6, 10), slice(10, 13)
 _min = np.minimum.reduce  # no Python wrapper: matters at 1 kHz
 STATE_DIM = 13
-
-
-def quat_multiply(p: np.ndarray, q: np.ndarray) -> np.ndarray:
-    """Hamilton product p (x) q for (..., 4) arrays (2.29)."""
-    pw, px, py, pz = np.moveaxis(np.asarray(p, dtype=float), -1, 0)
-    qw, qx, qy, qz = np.moveaxis(np.asarray(q, dtype=float), -1, 0)
-    return np.stack(
-        [
-            pw * qw - px * qx - py * qy - pz * qz,
-            pw * qx + px * qw + py * qz - pz * qy,
-            pw * qy - px * qz + py * qw + pz * qx,
-            pw * qz + px * qy - py * qx + pz * qw,
-        ],
-        axis=-1,
-    )
 
 
 def quat_conjugate(q: np.ndarray) -> np.ndarray:

@@ -19,11 +19,13 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+from firmware_params.naming import FirmwareName
+
 CTYPES = ("uint8_t", "int8_t", "uint16_t", "int16_t", "uint32_t", "int32_t", "float", "FP16")
 
 
 @dataclass(frozen=True)
-class VarSpec:
+class VarSpec(FirmwareName):
     """One firmware variable.
 
     ``name`` is ``group.name``; ``ctype`` the firmware C type; ``readonly`` set
@@ -41,22 +43,7 @@ class VarSpec:
     doc: str = ""
 
     def __post_init__(self) -> None:
-        if self.ctype not in CTYPES:
-            raise ValueError(f"{self.name}: unknown C type {self.ctype!r}")
-        if self.name.count(".") != 1:
-            raise ValueError(f"{self.name}: expected 'group.name'")
-
-    @property
-    def group(self) -> str:
-        return self.name.split(".", 1)[0]
-
-    @property
-    def short_name(self) -> str:
-        return self.name.split(".", 1)[1]
-
-    @property
-    def is_float(self) -> bool:
-        return self.ctype in ("float", "FP16")
+        self.check_name_and_type(CTYPES)
 
 
 def _p(name, ctype, default=0.0, *, ro=False, persistent=False, core=False, doc=""):
