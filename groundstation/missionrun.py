@@ -23,6 +23,7 @@ from groundstation.flight import (
     measured_skew_ms,
 )
 from groundstation.monitor import DroneMonitor, log_toc_names
+from groundstation.planfile import plan_trajectories
 from trajectories.polynomial import PiecewisePolynomial
 
 TRAJECTORY_ID = 1
@@ -75,21 +76,6 @@ def upload_plan(connections, trajectories: dict[str, PiecewisePolynomial], fmt: 
     if failed:
         raise UploadFailed("upload failed:\n  " + "\n  ".join(failed))
     return results
-
-
-def plan_trajectories(document: dict) -> dict[str, PiecewisePolynomial]:
-    """name -> trajectory from a ``cf-plan/1`` document (ValueError naming the drone)."""
-    if document.get("format") != "cf-plan/1":
-        raise ValueError(f"not a cf plan (format {document.get('format')!r}, want 'cf-plan/1')")
-    out = {}
-    for drone in document.get("drones", []):
-        try:
-            out[drone["name"]] = PiecewisePolynomial.from_plan_pieces(drone["pieces"])
-        except (KeyError, ValueError) as exc:
-            raise ValueError(f"plan drone {drone.get('name', '?')}: {exc}") from exc
-    if not out:
-        raise ValueError("the plan has no drones")
-    return out
 
 
 def match_drones(plan: dict[str, PiecewisePolynomial], swarm) -> dict[str, object]:

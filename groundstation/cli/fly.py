@@ -5,7 +5,6 @@ from __future__ import annotations
 import json
 import sys
 from contextlib import ExitStack
-from pathlib import Path
 
 import click
 from rich.table import Table
@@ -16,19 +15,13 @@ from groundstation.cli.errors import InputError, OperationalError
 
 
 def read_plan(path: str) -> dict:
-    try:
-        document = json.loads(Path(path).read_text())
-    except OSError as exc:
-        raise InputError(f"{path}: cannot read: {exc.strerror}") from exc
-    except json.JSONDecodeError as exc:
-        raise InputError(f"{path}: not JSON: {exc}") from exc
-    from groundstation.missionrun import plan_trajectories
+    from groundstation.planfile import PlanFileError
+    from groundstation.planfile import read_plan as read
 
     try:
-        plan_trajectories(document)
-    except ValueError as exc:
-        raise InputError(f"{path}: {exc}") from exc
-    return document
+        return read(path)
+    except PlanFileError as exc:
+        raise InputError(str(exc)) from exc
 
 
 def floor_positions(document: dict) -> list[list[float]]:

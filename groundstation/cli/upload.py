@@ -8,6 +8,7 @@ from pathlib import Path
 
 import click
 
+from groundstation.planfile import PlanFileError, plan_formats, plan_trajectories, read_plan
 from groundstation.upload import RETRIES, pack_plans, quiet_cflib_memory_warnings, upload_all
 from trajectories.packing import PackingError
 from trajectories.polynomial import PiecewisePolynomial
@@ -15,35 +16,14 @@ from trajectories.polynomial import PiecewisePolynomial
 from .common import SwarmSpec, connect, open_swarm, swarm_options
 from .errors import InputError, OperationalError
 
-PLAN_FORMAT = "cf-plan/1"
-
 
 def load_plan_trajectories(path: Path) -> tuple[dict[str, PiecewisePolynomial], dict[str, str]]:
     """Trajectory and packing format (from the plan, default auto) per drone of a plan.json."""
     try:
-        document = json.loads(Path(path).read_text())
-    except OSError as exc:
-        raise InputError(f"{path}: cannot read: {exc.strerror or exc}") from exc
-    except json.JSONDecodeError as exc:
-        raise InputError(f"{path}: not valid JSON: {exc}") from exc
-    if not isinstance(document, dict) or not isinstance(document.get("drones"), list):
-        raise InputError(f"{path}: expected a cf-plan document with a 'drones' list")
-    if document.get("format", PLAN_FORMAT) != PLAN_FORMAT:
-        raise InputError(f"{path}: format {document['format']!r} is not {PLAN_FORMAT}")
-    trajectories, formats = {}, {}
-    for k, drone in enumerate(document["drones"]):
-        name = drone.get("name", f"cf{k + 1}") if isinstance(drone, dict) else None
-        if not isinstance(name, str) or name in trajectories:
-            raise InputError(f"{path}: drones[{k}] needs a unique name")
-        try:
-            trajectories[name] = PiecewisePolynomial.from_plan_pieces(drone["pieces"])
-        except (KeyError, TypeError, ValueError) as exc:
-            raise InputError(f"{path}: drone {name}: bad pieces: {exc}") from exc
-        packing = drone.get("packing") or {}
-        formats[name] = packing.get("format", "auto") if isinstance(packing, dict) else "auto"
-    if not trajectories:
-        raise InputError(f"{path}: the plan has no drones")
-    return trajectories, formats
+        document = read_plan(path)
+    except PlanFileError as exc:
+        raise InputError(str(exc)) from exc
+    return plan_trajectories(document, str(path)), plan_formats(document)
 
 
 @click.command(name="upload")
