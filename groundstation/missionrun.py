@@ -119,13 +119,19 @@ class _TruthTracker:
     def __init__(self, sim, recorder, index: dict[str, int]) -> None:
         self.sim, self.recorder, self.index = sim, recorder, index  # name -> simulator drone
         self.samples: list[tuple[float, dict[str, np.ndarray]]] = []
+        self.trajectory_ends: dict[str, float] = {}  # simulator time each trajectory ends, s
 
     def sample(self) -> None:
+        from groundstation.sim.planner import TRAJECTORY
+
         with self.sim.runner.lock:
-            now = self.sim.swarm.time
-            truth = self.sim.swarm.truth_position
-            position = {name: truth[i].copy() for name, i in self.index.items()}
+            swarm = self.sim.swarm
+            now = swarm.time
+            position = {name: swarm.truth_position[i].copy() for name, i in self.index.items()}
             clocks = {name: self.sim.firmware.drone_time_ms(i) for name, i in self.index.items()}
+            for name, i in self.index.items():
+                if swarm.planner.state[i] == TRAJECTORY:
+                    self.trajectory_ends[name] = float(swarm.planner.trajectory_end[i])
         self.samples.append((now, position))
         if self.recorder is not None:
             for name, p in position.items():
@@ -225,7 +231,10 @@ def _results(plan, report: FlightReport, drones, truth, uploads) -> MissionResul
     truth_starts = {}
     if truth is not None and truth.samples:
         for d in drones:
-            start = truth_start_time(d.trajectory, *truth.path(d.name))
+            if d.name in truth.trajectory_ends:  # exact: the simulator's own start time
+                start = truth.trajectory_ends[d.name] - d.trajectory.duration
+            else:
+                start = truth_start_time(d.trajectory, *truth.path(d.name))
             if start is not None:
                 truth_starts[d.name] = start
         if len(truth_starts) > 1:
