@@ -44,6 +44,26 @@ def radio_groups(uris: Sequence[str]) -> list[tuple[int, int, int]]:
     return groups
 
 
+def radio_layout(swarm) -> dict[str, list[str]]:
+    """Which drones share which radio: 'radio 0 ch 80 2M' (or a simulated radio) -> names."""
+    from cflib.crtp.radiodriver import RadioDriver
+
+    rates = {0: "250K", 1: "1M", 2: "2M"}
+    sim = getattr(swarm, "sim", None)
+    per_radio = -(-len(swarm) // max(1, len(sim.radios))) if sim is not None else 1
+    layout: dict[str, list[str]] = {}
+    for k, d in enumerate(swarm):
+        if d.uri.startswith("radio://"):
+            devid, channel, rate, _address, _limit = RadioDriver.parse_uri(d.uri)
+            key = f"Crazyradio {devid} channel {channel} {rates.get(rate, rate)}"
+        elif d.uri.startswith("sim://"):
+            key = f"simulated radio {k // per_radio}"
+        else:
+            key = d.uri.split("://", 1)[0] + " (no shared radio)"
+        layout.setdefault(key, []).append(d.name)
+    return layout
+
+
 @dataclass
 class RadioBroadcaster:
     """Crazyradio broadcast: no acknowledgement, no retries, every listening drone hears it."""

@@ -98,6 +98,7 @@ class PreflightLimits:
     min_battery: float = 3.6  # V
     max_position_variance: float = 1e-2  # m^2
     max_start_offset: float = 0.3  # m between the estimate and the planned floor start (xy)
+    min_link_quality: float = 70.0  # % (cflib's link quality, where the link reports one)
 
 
 class FlightAborted(RuntimeError):
@@ -122,6 +123,10 @@ def preflight(drones: Sequence[FlightDrone], limits: PreflightLimits,
         if variance > limits.max_position_variance:
             problems.append(f"{d.name}: estimator not converged (position variance "
                             f"{variance:.2e} m² > {limits.max_position_variance:.0e})")
+        quality = v.get("link.quality")
+        if quality is not None and quality < limits.min_link_quality:
+            problems.append(f"{d.name}: link quality {quality:.0f} % below "
+                            f"{limits.min_link_quality:.0f} %")
         offset = float(np.linalg.norm(d.monitor.position()[:2] - d.floor[:2]))
         if not offset <= limits.max_start_offset:
             problems.append(f"{d.name}: stands {offset:.2f} m from its planned start "

@@ -166,6 +166,7 @@ def fly_mission(document: dict, swarm, connections, *, upload: Callable | None =
     for name, traj in plan.items():
         scf = connections[name]
         monitor = DroneMonitor(name)
+        monitor.watch_link(scf.cf)
         if recorder is None:
             monitor.start(scf.cf, available=log_toc_names(scf.cf))
         else:  # one set of log blocks: the recorder's feeds the monitor too (radio budget)
@@ -175,6 +176,10 @@ def fly_mission(document: dict, swarm, connections, *, upload: Callable | None =
                                 time_scale=_sim_speed(swarm))
             feed_monitor(attachment, monitor)
             attachments.append(attachment)
+            rate = sum(b.rate_hz for b in attachment.plan.blocks)
+            if on_event is not None:
+                on_event(f"{name}: {len(attachment.plan.blocks)} log blocks, "
+                         f"{rate:.0f} packets/s from the drone")
             t = np.linspace(0.0, traj.duration, 200)
             recorder.record_plan(name, traj.evaluate(t).position, duration=traj.duration)
         flight_drones.append(FlightDrone(

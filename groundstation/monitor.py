@@ -77,6 +77,14 @@ class DroneMonitor:
     def wait_first(self, wall_timeout: float) -> None:
         self.wait_for_time(0, wall_timeout)
 
+    def watch_link(self, cf) -> None:
+        """Keep cflib's link quality (0..100 %) of ``cf`` as ``link.quality``."""
+        def quality(value: float) -> None:
+            with self._cond:
+                self.values["link.quality"] = float(value)
+
+        cf.link_statistics.link_quality_updated.add_callback(quality)
+
     def start(self, cf, period_ms: int = 20, health_period_ms: int = 100,
               available: Iterable[str] | None = None) -> None:
         """Create and start the log blocks on ``cf`` (a cflib Crazyflie)."""

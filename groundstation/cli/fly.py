@@ -65,6 +65,10 @@ def run_flight(document: dict, swarm_spec: SwarmSpec, *, log_path=None, fmt="aut
         with stderr.status(f"connecting {len(swarm)} drone(s)"):
             connections = stack.enter_context(connect(swarm, timeout=timeout))
         stderr.print(f"connected {len(swarm)} drone(s)")
+        from groundstation.broadcast import radio_layout
+
+        for radio, names in radio_layout(swarm).items():
+            stderr.print(f"  {radio}: {len(names)} drone(s) ({' '.join(names)})")
         _apply_profiles(swarm, connections)
         recorder = None
         if log_path is not None:
