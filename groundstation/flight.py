@@ -83,8 +83,6 @@ class DroneOutcome:
 @dataclass
 class FlightReport:
     outcomes: dict[str, DroneOutcome]
-    start_skew_ms: float | None = None
-    skew_source: str = "none"
     interrupted: bool = False
     events: list[tuple[float, str]] = field(default_factory=list)
 
