@@ -22,7 +22,7 @@ from groundstation.flight import (
     SwarmFlight,
     measured_skew_ms,
 )
-from groundstation.monitor import DroneMonitor, log_toc_names
+from groundstation.monitor import start_monitor
 from groundstation.planfile import plan_trajectories
 from trajectories.polynomial import PiecewisePolynomial
 
@@ -87,30 +87,11 @@ def match_drones(plan: dict[str, PiecewisePolynomial], swarm) -> dict[str, objec
     return {name: swarm[name] for name in plan}
 
 
-# recorder field -> the firmware name the flight code reads
-_MONITOR_NAMES = {"x": "stateEstimate.x", "y": "stateEstimate.y", "z": "stateEstimate.z",
-                  "sx": "ctrltarget.x", "sy": "ctrltarget.y", "sz": "ctrltarget.z",
-                  "vbat": "pm.vbat", "varX": "kalman.varX", "varY": "kalman.varY",
-                  "varZ": "kalman.varZ"}
-
-
 def _sim_speed(swarm) -> float:
     """Simulated seconds per wall second (1 for real drones; 1 when flat out: no pacing)."""
     sim = getattr(swarm, "sim", None)
     speed = float(sim.runner.speed) if sim is not None else 1.0
     return speed if math.isfinite(speed) and speed > 0 else 1.0
-
-
-def feed_monitor(attachment, monitor: DroneMonitor) -> None:
-    """Drive ``monitor`` from a recorder attachment's decoded log blocks."""
-    def on_data(timestamp, _data, _config) -> None:
-        snapshot = attachment.snapshot()
-        monitor.on_data(timestamp, {firmware: snapshot[field]
-                                    for field, firmware in _MONITOR_NAMES.items()
-                                    if field in snapshot})
-
-    for config in attachment.configs:
-        config.data_received_cb.add_callback(on_data)
 
 
 class _TruthTracker:
@@ -162,24 +143,17 @@ def fly_mission(document: dict, swarm, connections, *, upload: Callable | None =
     plan = plan_trajectories(document)
     drones_cfg = match_drones(plan, swarm)
     upload_results = upload(connections, plan) if upload is not None else {}
-    flight_drones, attachments = [], []
+    flight_drones, monitors = [], []
     for name, traj in plan.items():
         scf = connections[name]
-        monitor = DroneMonitor(name)
-        monitor.watch_link(scf.cf)
-        if recorder is None:
-            monitor.start(scf.cf, available=log_toc_names(scf.cf))
-        else:  # one set of log blocks: the recorder's feeds the monitor too (radio budget)
-            from groundstation.telemetry.attach import attach
-
-            attachment = attach(recorder, scf, name, drones_per_radio=len(plan),
+        monitor = start_monitor(scf, name, recorder, drones_per_radio=len(plan),
                                 time_scale=_sim_speed(swarm))
-            feed_monitor(attachment, monitor)
-            attachments.append(attachment)
-            rate = sum(b.rate_hz for b in attachment.plan.blocks)
-            if on_event is not None:
-                on_event(f"{name}: {len(attachment.plan.blocks)} log blocks, "
-                         f"{rate:.0f} packets/s from the drone")
+        monitors.append(monitor)
+        blocks = monitor.attachment.plan.blocks
+        if on_event is not None:
+            on_event(f"{name}: {len(blocks)} log blocks, "
+                     f"{sum(b.rate_hz for b in blocks):.0f} packets/s from the drone")
+        if recorder is not None:
             t = np.linspace(0.0, traj.duration, 200)
             recorder.record_plan(name, traj.evaluate(t).position, duration=traj.duration)
         flight_drones.append(FlightDrone(
@@ -203,10 +177,8 @@ def fly_mission(document: dict, swarm, connections, *, upload: Callable | None =
     try:
         report = _run_with_truth(flight, truth)
     finally:
-        for d in flight_drones:
-            d.monitor.stop()
-        for attachment in attachments:
-            attachment.stop()
+        for monitor in monitors:
+            monitor.stop()
     return _results(plan, report, flight_drones, truth, upload_results)
 
 

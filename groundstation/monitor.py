@@ -10,15 +10,11 @@ from __future__ import annotations
 
 import threading
 import time
-from collections.abc import Callable, Iterable
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
-from cflib.crazyflie.log import LogConfig
 
-STATE_VARIABLES = ("stateEstimate.x", "stateEstimate.y", "stateEstimate.z",
-                   "ctrltarget.x", "ctrltarget.y", "ctrltarget.z")
-HEALTH_VARIABLES = ("pm.vbat", "kalman.varX", "kalman.varY", "kalman.varZ")  # position variances
 TIMESTAMP_WRAP = 1 << 24  # log timestamps are 24-bit milliseconds
 
 
@@ -37,8 +33,8 @@ class DroneMonitor:
     listeners: list[Callable[[str, int, dict], None]] = field(default_factory=list)
     _last_raw: int = -1
     _wraps: int = 0
+    attachment: object | None = None  # groundstation.telemetry.attach.LogAttachment
     _cond: threading.Condition = field(default_factory=threading.Condition)
-    _configs: list[LogConfig] = field(default_factory=list)
 
     def on_data(self, timestamp: int, data: dict, _config=None) -> None:
         """cflib data callback: store values and advance the unwrapped drone clock."""
@@ -77,42 +73,37 @@ class DroneMonitor:
     def wait_first(self, wall_timeout: float) -> None:
         self.wait_for_time(0, wall_timeout)
 
-    def watch_link(self, cf) -> None:
-        """Keep cflib's link quality (0..100 %) of ``cf`` as ``link.quality``."""
-        def quality(value: float) -> None:
-            with self._cond:
-                self.values["link.quality"] = float(value)
-
-        cf.link_statistics.link_quality_updated.add_callback(quality)
-
-    def start(self, cf, period_ms: int = 20, health_period_ms: int = 100,
-              available: Iterable[str] | None = None) -> None:
-        """Create and start the log blocks on ``cf`` (a cflib Crazyflie)."""
-        names = set(available) if available is not None else None
-        for block, variables, period in (("cf-state", STATE_VARIABLES, period_ms),
-                                         ("cf-health", HEALTH_VARIABLES, health_period_ms)):
-            config = LogConfig(name=block, period_in_ms=period)
-            for var in variables:
-                if names is None or var in names:
-                    config.add_variable(var, "float")
-            if not config.variables:
-                continue
-            cf.log.add_config(config)
-            config.data_received_cb.add_callback(self.on_data)
-            config.start()
-            self._configs.append(config)
-
     def stop(self) -> None:
-        for config in self._configs:
-            try:
-                config.stop()
-                config.delete()
-            except Exception:  # link may already be gone
-                pass
-        self._configs.clear()
+        """Stop the log blocks feeding this monitor (a closed link is ignored)."""
+        if self.attachment is not None:
+            self.attachment.stop()
 
 
-def log_toc_names(cf) -> set[str]:
-    """All 'group.name' log variables in a connected drone's TOC."""
-    toc = cf.log.toc.toc
-    return {f"{group}.{name}" for group, items in toc.items() for name in items}
+# recorder attachment field -> the firmware name the flight code reads
+MONITOR_NAMES = {"x": "stateEstimate.x", "y": "stateEstimate.y", "z": "stateEstimate.z",
+                 "sx": "ctrltarget.x", "sy": "ctrltarget.y", "sz": "ctrltarget.z",
+                 "vbat": "pm.vbat", "varX": "kalman.varX", "varY": "kalman.varY",
+                 "varZ": "kalman.varZ", "quality": "link.quality"}
+
+
+def start_monitor(scf, name: str, recorder=None, drones_per_radio: int = 1,
+                  time_scale: float = 1.0) -> DroneMonitor:
+    """A monitor of one connected drone, fed by the telemetry log blocks.
+
+    One set of blocks serves both the flight code and the recorder (when
+    given), planned within the radio budget by `groundstation.telemetry.logplan`.
+    """
+    from groundstation.telemetry.attach import attach
+
+    attachment = attach(recorder, scf, name, drones_per_radio=drones_per_radio,
+                        time_scale=time_scale)
+    monitor = DroneMonitor(name, attachment=attachment)
+
+    def on_data(timestamp: int, _data, _config) -> None:
+        snapshot = attachment.snapshot()
+        monitor.on_data(timestamp, {firmware: snapshot[key]
+                                    for key, firmware in MONITOR_NAMES.items() if key in snapshot})
+
+    for config in attachment.configs:
+        config.data_received_cb.add_callback(on_data)
+    return monitor

@@ -66,7 +66,7 @@ def _two_drone_flight(swarm, conns, on_event):
     from groundstation.broadcast import SimBroadcaster
     from groundstation.flight import FlightDrone, SwarmFlight
     from groundstation.missionrun import upload_plan
-    from groundstation.monitor import DroneMonitor, log_toc_names
+    from groundstation.monitor import start_monitor
 
     floors = [swarm[n].initial_position for n in ("cf1", "cf2")]
     trajs = {n: _line(np.r_[f[:2], 0.5], np.r_[f[:2], 0.5] + [0.0, 1.0, 0.3], 3.0)
@@ -74,8 +74,7 @@ def _two_drone_flight(swarm, conns, on_event):
     upload_plan(conns, trajs, fmt="poly4d", show_progress=False)
     drones = []
     for n, traj in trajs.items():
-        monitor = DroneMonitor(n)
-        monitor.start(conns[n].cf, available=log_toc_names(conns[n].cf))
+        monitor = start_monitor(conns[n], n, drones_per_radio=2)
         drones.append(FlightDrone(n, conns[n], traj, np.asarray(swarm[n].initial_position),
                                   monitor, group_mask=swarm[n].group_mask))
     return SwarmFlight(drones, SimBroadcaster(swarm.sim), on_event=on_event)

@@ -13,10 +13,10 @@ from rich.table import Table
 
 from groundstation.cli.common import SwarmSpec, connect, open_swarm, swarm_options
 from groundstation.cli.console import stderr
-from groundstation.monitor import DroneMonitor, log_toc_names
+from groundstation.monitor import DroneMonitor, start_monitor
 
 
-def drone_status(name: str, scf, monitor: DroneMonitor, link_quality: float | None) -> dict:
+def drone_status(name: str, scf, monitor: DroneMonitor) -> dict:
     """One row of the status table: values as read from the drone."""
     v = monitor.values
     try:
@@ -24,7 +24,7 @@ def drone_status(name: str, scf, monitor: DroneMonitor, link_quality: float | No
     except Exception:  # old firmware or link gone
         states = []
     variance = max((v.get(f"kalman.var{a}", np.nan) for a in "XYZ"), default=np.nan)
-    return {"name": name, "uri": scf.cf.link_uri, "link_quality": link_quality,
+    return {"name": name, "uri": scf.cf.link_uri, "link_quality": v.get("link.quality"),
             "battery": v.get("pm.vbat"), "position": monitor.position().round(3).tolist(),
             "position_variance": None if np.isnan(variance) else float(variance),
             "supervisor": states, "drone_time_s": monitor.drone_time_ms / 1000.0,
@@ -57,20 +57,18 @@ def status(swarm_spec: SwarmSpec, watch: bool, as_json: bool) -> None:
       cf swarm status --swarm swarm.toml --watch
     """
     with open_swarm(swarm_spec) as swarm, connect(swarm) as links:
-        monitors, quality = {}, {}
-        for name, scf in links.items():
-            monitors[name] = DroneMonitor(name)
-            monitors[name].start(scf.cf, period_ms=100, available=log_toc_names(scf.cf))
-            scf.cf.link_statistics.link_quality_updated.add_callback(
-                lambda q, n=name: quality.__setitem__(n, float(q)))
+        monitors = {name: start_monitor(scf, name, drones_per_radio=len(links))
+                    for name, scf in links.items()}
         for m in monitors.values():
             m.wait_first(5.0)
 
         def snapshot() -> list[dict]:
-            if swarm.sim is not None:
-                for i, name in enumerate(links):
-                    quality[name] = swarm.sim.radio.link_quality(i)
-            return [drone_status(n, links[n], monitors[n], quality.get(n)) for n in links]
+            rows = [drone_status(n, links[n], monitors[n]) for n in links]
+            if swarm.sim is not None:  # the simulated radio knows before cflib reports it
+                for i, row in enumerate(rows):
+                    if row["link_quality"] is None:
+                        row["link_quality"] = swarm.sim.radio.link_quality(i)
+            return rows
 
         try:
             if watch:
