@@ -356,16 +356,22 @@ def _read_sequential(stream, wanted_topics: set[str] | None):
     return channels, topics
 
 
+def _read_summary(stream):
+    """The summary section: fast bulk parse, else the mcap reader's; None if unreadable."""
+    summary = _fast_summary(stream)
+    if summary is not None:
+        return summary
+    stream.seek(0)
+    try:
+        return make_reader(stream).get_summary()
+    except (McapError, EOFError, struct.error, ValueError):
+        return None
+
+
 def channel_topics(path: str) -> list[str] | None:
     """The topics of an indexed file's channels (None without a readable summary)."""
     with open(path, "rb") as stream:
-        summary = _fast_summary(stream)
-        if summary is None:
-            stream.seek(0)
-            try:
-                summary = make_reader(stream).get_summary()
-            except (McapError, EOFError, struct.error, ValueError):
-                return None
+        summary = _read_summary(stream)
         return None if summary is None else [c.topic for c in summary.channels.values()]
 
 
@@ -377,13 +383,7 @@ def read_flight(path: str, topics: Iterable[str] | None = None,
     with open(path, "rb") as stream:
         if stream.read(8) != b"\x89MCAP0\r\n":
             raise ValueError("not an MCAP file")
-        summary = _fast_summary(stream)
-        if summary is None:
-            stream.seek(0)
-            try:
-                summary = make_reader(stream).get_summary()
-            except (McapError, EOFError, struct.error, ValueError):
-                summary = None
+        summary = _read_summary(stream)
         indexed = summary is not None and summary.chunk_indexes and all(
             ci.message_index_length > 0 for ci in summary.chunk_indexes)
         if indexed:
